@@ -72,8 +72,8 @@ def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,
               train_crop_hw: tuple[int, int] = CPU_TRAIN_CROP_HW, eval_crop_hw: tuple[int, int] | None = None,
               lr: float = CPU_LR, n_batch: int = 8, threads: int = 2) -> Scale:
     """The CPU scale: ResNet-18 of ``width`` channels, ``n_train`` training samples for ``n_epochs``,
-    Adam lr ``lr`` (no decay within the run), fp32 (bf16 autocast is many times slower than fp32 on
-    CPUs without AMX / AVX512-BF16).
+    Adam lr ``lr`` halved every third of the run (``lr_step_epochs``), fp32 (bf16 autocast is many
+    times slower than fp32 on CPUs without AMX / AVX512-BF16).
 
     Training sees a bottom-centred ``train_crop_hw`` crop of each frame (the full height, so the top
     region is trained on; a fraction of the compute of the whole frame); the network is fully
@@ -82,15 +82,22 @@ def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,
     """
     common = ["--threads", str(threads), "-w", "1", "--no-progress"]
     val = [] if n_val is None else ["--max-val-samples", str(n_val)]
-    train = ["-l", "18", "--width", str(width), "--lr", f"{lr:g}", "--lr-step", "1000", "-b", str(n_batch),
+    lr_step = lr_step_epochs(n_epochs)
+    train = ["-l", "18", "--width", str(width), "--lr", f"{lr:g}", "--lr-step", str(lr_step), "--lr-gamma", "0.5",
+             "-b", str(n_batch),
              "--epochs", str(n_epochs), "--max-train-samples", str(n_train), "--no-tensorboard",
              "--vis-samples", "0", "--crop", *map(str, train_crop_hw), *common, *val]
     evaluate = [*common, *val] + ([] if eval_crop_hw is None else ["--crop", *map(str, eval_crop_hw)])
     eval_text = "the whole frame" if eval_crop_hw is None else f"crop {eval_crop_hw[0]}x{eval_crop_hw[1]}"
     return Scale("cpu", tuple(train), tuple(evaluate), width, 18,
                  f"CPU scale: synthetic set, ResNet-18 width {width}, {n_train} train samples x {n_epochs} epochs, "
-                 f"batch {n_batch}, Adam lr {lr:g} (constant), training crop {train_crop_hw[0]}x{train_crop_hw[1]}, "
+                 f"batch {n_batch}, Adam lr {lr:g} halved every {lr_step} epochs, training crop {train_crop_hw[0]}x{train_crop_hw[1]}, "
                  f"evaluation on {eval_text}, fp32, {threads} threads")
+
+
+def lr_step_epochs(n_epochs: int) -> int:
+    """Epochs between the halvings of the CPU scale's learning rate: a third of the run (at least 1)."""
+    return max(1, round(n_epochs / 3))
 
 
 def paper_scale() -> Scale:

@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
-CPU_DEFAULTS = {"train_samples": 64, "epochs": 5, "val_samples": 50}
+CPU_DEFAULTS = {"train_samples": 160, "epochs": 5, "val_samples": 50}
 COLUMNS = ("input", "loss", "encoder", "skip", "width", "pairs", "max-pool", "dropout + wd", "split d/img", "image")
 DROPOUT, WEIGHT_DECAY = 0.2, 1e-4  # the paper does not state its values (not found in our sources)
 # The paper's Table 2 (KITTI val RMSE) could not be found in a reliable source: reported as "not found".

@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
-CPU_DEFAULTS = {"train_samples": 64, "epochs": 6, "val_samples": 40}
+CPU_DEFAULTS = {"train_samples": 160, "epochs": 6, "val_samples": 40}
 GRIDS = {  # scale -> (sensor beams, levels, supervised inputs, self-supervised inputs, self-supervised samplings)
     "cpu": (32, (32, 8, 2), ("d", "rgbd"), ("rgbd",), ("beams",)),
     "paper": (64, (64, 32, 16, 8, 4, 2), ("d", "rgbd"), ("d", "rgbd"), ("beams", "uniform_match_beams")),

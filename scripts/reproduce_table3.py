@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
-CPU_DEFAULTS = {"train_samples": 96, "epochs": 5, "val_samples": 50}
+CPU_DEFAULTS = {"train_samples": 200, "epochs": 6, "val_samples": 50}
 METHODS = (("photo", "photometric only", 1901), ("sparse+photo", "self-supervised (sparse + photo)", 1385),
            ("dense", "supervised (semi-dense GT)", 879))  # paper: KITTI val RMSE (mm), Table 3
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae")
