@@ -163,8 +163,13 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path)
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {exc}") from None
 
 
-def model_kwargs(args: Namespace) -> dict[str, Any]:
-    """DepthCompletionNet constructor arguments from the options."""
+def model_kwargs(args: Namespace, init_depth: float | None = None) -> dict[str, Any]:
+    """DepthCompletionNet constructor arguments from the options; ``init_depth`` (metres) replaces
+    ``--init-depth`` (needed when that is "auto", which only the training set can resolve)."""
+    if init_depth is None:
+        init_depth = getattr(args, "init_depth", 0.0)
+        if init_depth == "auto":
+            raise ValueError("--init-depth auto must be resolved from the training set first (auto_init_depth)")
     width, depth_fraction = args.width, 0.25
     if args.split is not None:
         n_depth, n_image = args.split
@@ -172,7 +177,29 @@ def model_kwargs(args: Namespace) -> dict[str, Any]:
         width = width if width is not None else n_depth + n_image
     return dict(modality=args.input, layers=args.layers, width=width, depth_fraction=depth_fraction,
                 skip=not args.no_skip, pairs=args.pairs, maxpool=args.maxpool, dropout=args.dropout,
-                activation=args.activation, min_depth=args.min_depth)
+                activation=args.activation, min_depth=args.min_depth, init_depth=float(init_depth))
+
+
+def auto_init_depth(dataset, n_samples: int = 16) -> float:
+    """Median depth (metres) of the valid input LiDAR ("d", else "gt") of ``n_samples`` training
+    samples evenly spaced over ``dataset`` (deterministic, so every DDP process agrees)."""
+    n_total = len(dataset)
+    if n_total == 0:
+        raise InputError("--init-depth auto: the training set is empty")
+    n_used = min(n_samples, n_total)
+    indices = sorted({round(i * (n_total - 1) / max(1, n_used - 1)) for i in range(n_used)})
+    values = []
+    for index in indices:
+        sample = dataset[index]
+        depth = sample.get("d", sample.get("gt"))
+        if depth is None:
+            raise InputError("--init-depth auto needs sparse depth (input d) or ground truth in the samples")
+        depth = torch.as_tensor(depth)
+        values.append(depth[depth > 0].float())
+    valid = torch.cat(values)
+    if valid.numel() == 0:
+        raise InputError(f"--init-depth auto: no valid depth in training samples {indices}")
+    return float(valid.median())
 
 
 def build_criterion(args: Namespace):
@@ -200,6 +227,14 @@ def to_device(batch: Mapping[str, Any], device: torch.device, channels_last: boo
 def model_inputs(batch: Mapping[str, Any], modality: str) -> dict[str, torch.Tensor]:
     """Only the tensors the network reads (keeps DDP / compile away from names, poses, ...)."""
     return {key: batch[key] for key in required_keys(modality)}
+
+
+def drop_input_points(batch: Mapping[str, Any], fraction: float) -> dict[str, Any]:
+    """A shallow copy of ``batch`` whose "d" (N x 1 x H x W metres) has each valid point zeroed with
+    probability ``fraction``; the caller keeps the original batch as the loss target."""
+    depth = batch["d"]
+    keep = torch.rand(depth.shape, device=depth.device) >= fraction
+    return {**batch, "d": torch.where(keep, depth, torch.zeros_like(depth))}
 
 
 def load_model(path: Path, device: torch.device) -> tuple[DepthCompletionNet, dict[str, Any]]:
@@ -454,7 +489,8 @@ class Trainer:
                 raise InputError(f"--resume {self.args.resume}: the checkpoint's network takes input "
                                  f"{net.modality!r}, not --input {self.args.input}")
         else:
-            net = DepthCompletionNet(**model_kwargs(self.args))
+            init_depth = auto_init_depth(self.train_set) if self.args.init_depth == "auto" else None
+            net = DepthCompletionNet(**model_kwargs(self.args, init_depth))
         if self.args.sync_bn and self.ctx.distributed:
             if self.device.type != "cuda":
                 raise InputError("--sync-bn needs CUDA (PyTorch's SyncBatchNorm is GPU-only); omit it on CPUs")
@@ -530,6 +566,7 @@ class Trainer:
               f"data: {self.data_folder}, layout {a.data_layout} ({len(self.train_set)} train / "
               f"{len(self.val_set)} val samples; val scored on {self.val_gt_title()})\n"
               f"network: ResNet-{a.layers} {self.net.modality}, {count_parameters(self.net) / 1e6:.2f} M parameters; "
+              f"initial output {self.net.to_config()['init_depth']:.2f} m; "
               f"device {self.device}, {self.ctx.world_size} process(es), batch {a.batch_size} per process\n"
               f"training: mode {a.train_mode}, epochs {self.epoch}..{a.epochs - 1}, lr {a.lr:g}", flush=True)
 
@@ -605,8 +642,11 @@ class Trainer:
 
     def process_batch(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
+        inputs = batch
+        if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
+            inputs = drop_input_points(batch, self.args.drop_input_points)
         with autocast(self.device, self.amp_dtype):
-            pred = self.model(model_inputs(batch, self.net.modality))
+            pred = self.model(model_inputs(inputs, self.net.modality))
         pred = pred.float()
         total, parts = self.compute_losses(pred, batch)
         return pred, total, parts

@@ -85,7 +85,7 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0,
-                 init_std: float = 1e-3) -> dict[str, Any]:
+                 init_std: float = 1e-3, init_depth: float = 0.0) -> dict[str, Any]:
     """Validate the constructor arguments and return them as a plain JSON-able dict.
 
     ``width`` = None is resolved here (32 for modality "d", else 64), so the dict is explicit.
@@ -113,11 +113,13 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     if not math.isfinite(float(init_std)) or float(init_std) <= 0:
         raise ValueError(f"init_std must be a finite number > 0, got {init_std!r}")
+    if not math.isfinite(float(init_depth)) or float(init_depth) < 0:
+        raise ValueError(f"init_depth must be a finite number >= 0 (metres), got {init_depth!r}")
     return {"modality": modality, "layers": int(layers), "width": int(width),
             "depth_fraction": float(depth_fraction), "skip": bool(skip), "pairs": int(pairs),
             "maxpool": bool(maxpool), "dropout": float(dropout), "activation": activation,
             "min_depth": float(min_depth), "output_scale": float(output_scale),
-            "init_std": float(init_std)}
+            "init_std": float(init_std), "init_depth": float(init_depth)}
 
 
 def _split_channels(width: int, depth_fraction: float) -> tuple[int, int]:
@@ -209,17 +211,22 @@ class DepthCompletionNet(nn.Module):
         min_depth: tau, metres: in eval mode predictions below it are clipped to it.
         output_scale: the raw output is multiplied by this (metres per raw unit).
         init_std: std of the zero-mean Gaussian init of all conv weights.
+        init_depth: metres: the final conv's bias starts at ``init_depth / output_scale``, so the
+            untrained network predicts about this depth everywhere. 0 (the reference) starts at 0 m:
+            Adam then moves the output by only about ``output_scale x lr`` metres per step, which
+            costs a short run its first tens of steps just to reach the scene's depth range.
     """
 
     def __init__(self, modality: str = "rgbd", layers: int = 34, width: int | None = None,
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
-                 min_depth: float = 0.9, output_scale: float = 100.0, init_std: float = 1e-3):
+                 min_depth: float = 0.9, output_scale: float = 100.0, init_std: float = 1e-3,
+                 init_depth: float = 0.0):
         super().__init__()
         cfg = model_config(modality=modality, layers=layers, width=width,
                            depth_fraction=depth_fraction, skip=skip, pairs=pairs, maxpool=maxpool,
                            dropout=dropout, activation=activation, min_depth=min_depth,
-                           output_scale=output_scale, init_std=init_std)
+                           output_scale=output_scale, init_std=init_std, init_depth=init_depth)
         self._config = cfg
         self.modality = modality
         self.image_key = _image_key(modality)
@@ -239,7 +246,7 @@ class DepthCompletionNet(nn.Module):
         self.dropout = nn.Dropout2d(cfg["dropout"]) if cfg["dropout"] > 0 else None
         n_final = dec_out[1] + (enc_channels[1] if self.skip else 0)
         self.convtf = nn.Sequential(nn.Conv2d(n_final, 1, 1, bias=True))
-        self.reset_parameters(cfg["init_std"])
+        self.reset_parameters(cfg["init_std"], cfg["init_depth"])
 
     # ----------------------------------------------------------------------------- building
     def _build_conv1(self, width: int, depth_fraction: float, activation: str) -> None:
@@ -274,8 +281,9 @@ class DepthCompletionNet(nn.Module):
             n_in = dec_out[k] + (enc_channels[k] if self.skip else 0)
         return {k: dec_out[k] for k in range(1, self.pairs + 1)}
 
-    def reset_parameters(self, init_std: float) -> None:
-        """Convs ~ N(0, init_std^2) with zero bias; BN weight 1, bias 0 (the reference's init)."""
+    def reset_parameters(self, init_std: float, init_depth: float = 0.0) -> None:
+        """Convs ~ N(0, init_std^2) with zero bias; BN weight 1, bias 0 (the reference's init); then
+        the final conv's bias = ``init_depth / output_scale`` (metres -> raw units)."""
         for m in self.modules():
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 nn.init.normal_(m.weight, 0.0, init_std)
@@ -284,6 +292,8 @@ class DepthCompletionNet(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+        if self.output_scale > 0:
+            nn.init.constant_(self.convtf[0].bias, init_depth / self.output_scale)
 
     # ----------------------------------------------------------------------------- config
     def to_config(self) -> dict[str, Any]:

@@ -172,6 +172,23 @@ def _add_model_options(group) -> None:
                        help="activation outside the residual blocks (leaky = LeakyReLU 0.2, the reference)")
     group.add_argument("--min-depth", type=float, default=0.9,
                        help="tau, metres: evaluation predictions are clipped below at it")
+    group.add_argument("--init-depth", type=_init_depth, default=0.0, metavar="METRES|auto",
+                       help="depth the untrained network predicts everywhere (its output bias): 0 = the "
+                            "reference's init; auto = the median input LiDAR depth of 16 training samples. "
+                            "Short runs reach the scene's depth range in a few steps instead of tens")
+
+
+def _init_depth(text: str) -> float | str:
+    """--init-depth value: "auto" or metres >= 0."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres >= 0 or 'auto', got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected metres >= 0 or 'auto', got {text!r}")
+    return value
 
 
 def _add_training_options(group) -> None:
@@ -209,6 +226,10 @@ def _add_loss_options(group) -> None:
     group.add_argument("--photo-scales", type=int, nargs="+", default=None, metavar="S",
                        help="downsampling factors of the multi-scale photometric loss "
                             "(default: the criterion's, 2 4 8 16 32)")
+    group.add_argument("--drop-input-points", type=float, default=0.0, metavar="F",
+                       help="training only: hide a random fraction F of each sample's LiDAR points from the "
+                            "network input while the depth loss still scores them, so sparse-depth supervision "
+                            "teaches interpolation instead of copying (beyond the paper; 0 = off)")
     group.add_argument("--loss-preset", default="paper", choices=sorted(LOSS_PRESETS),
                        help="self-supervised loss: paper = the paper's (every switch below off), ours = "
                             + " + ".join(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
@@ -429,6 +450,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
     for name, value in non_negative.items():
         if value < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+    if not 0.0 <= args.drop_input_points < 1.0:
+        raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):
         raise ValueError(f"--sparsify {args.sparsify!r}: expected beams:K, uniform:N or uniform_match_beams:K "
                          "(counts >= 1)")

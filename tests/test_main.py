@@ -87,6 +87,43 @@ def test_photo_modes_refuse_inputs_without_depth(mode, modality, capsys):
     assert f"--train-mode {mode}" in err and "--input" in err
 
 
+def test_init_depth_option_and_auto_median(capsys):
+    assert options.parse_args([]).init_depth == 0.0
+    assert options.parse_args(["--init-depth", "auto"]).init_depth == "auto"
+    assert options.parse_args(["--init-depth", "7.5"]).init_depth == 7.5
+    for bad in ("-1", "near", "inf"):
+        with pytest.raises(SystemExit):
+            options.parse_args(["--init-depth", bad])
+        assert "--init-depth" in capsys.readouterr().err
+    d = torch.zeros(1, 4, 4)
+    samples = [{"d": d.clone()} for _ in range(3)]
+    samples[0]["d"][0, 0, :3] = torch.tensor([1.0, 2.0, 9.0])
+    samples[2]["d"][0, 1, :2] = torch.tensor([4.0, 5.0])
+    assert main.auto_init_depth(samples) == 4.0  # median of 1, 2, 4, 5, 9 (lower median, torch)
+    with pytest.raises(main.InputError, match="no valid depth"):
+        main.auto_init_depth([{"d": d}])
+    with pytest.raises(ValueError, match="auto"):
+        main.model_kwargs(options.parse_args(["--init-depth", "auto"]))
+
+
+def test_drop_input_points_hides_points_from_the_input_only(capsys):
+    torch.manual_seed(0)
+    d = torch.rand(2, 1, 40, 50) * 20 + 1
+    d[:, :, ::2] = 0  # half the pixels have no LiDAR
+    batch = {"d": d, "rgb": torch.zeros(2, 3, 40, 50)}
+    dropped = main.drop_input_points(batch, 0.3)
+    assert dropped["rgb"] is batch["rgb"] and torch.equal(batch["d"], d)  # the loss target is untouched
+    kept = dropped["d"] > 0
+    assert torch.equal(dropped["d"][kept], d[kept])  # surviving points keep their depth
+    assert not kept[d <= 0].any()
+    share_dropped = 1 - kept.sum().item() / (d > 0).sum().item()
+    assert 0.25 < share_dropped < 0.35
+    assert torch.equal(main.drop_input_points(batch, 0.0)["d"], d)
+    with pytest.raises(SystemExit):
+        options.parse_args(["--drop-input-points", "1.0"])
+    assert "--drop-input-points" in capsys.readouterr().err
+
+
 def test_split_sets_the_conv1_branches():
     kwargs = main.model_kwargs(options.parse_args(["-i", "rgbd", "--split", "32", "32"]))
     assert kwargs["width"] == 64 and kwargs["depth_fraction"] == 0.5

@@ -240,6 +240,20 @@ def test_init_statistics():
     assert other.conv3[0].conv1.weight.std().item() == pytest.approx(0.01, rel=0.1)
 
 
+def test_init_depth_sets_the_untrained_prediction():
+    batch = {"rgb": torch.rand(2, 3, 16, 32) * 255, "d": torch.rand(2, 1, 16, 32) * 30}
+    torch.manual_seed(0)
+    reference = DepthCompletionNet(**TINY).train()
+    torch.manual_seed(0)
+    started = DepthCompletionNet(init_depth=12.5, **TINY).train()
+    assert started.convtf[0].bias.item() == pytest.approx(12.5 / started.output_scale)
+    assert reference.convtf[0].bias.item() == 0.0
+    with torch.no_grad():
+        offset = started(batch) - reference(batch)
+    assert torch.allclose(offset, torch.full_like(offset, 12.5), atol=1e-4)
+    assert DepthCompletionNet.from_config(started.to_config()).convtf[0].bias.item() == pytest.approx(0.125)
+
+
 def test_only_final_conv_has_bias():
     biased = [name for name, m in arch(layers=18).named_modules()
               if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and m.bias is not None]
@@ -309,7 +323,8 @@ def test_unknown_modality():
 @pytest.mark.parametrize("kwargs,word", [
     (dict(layers=50), "layers"), (dict(pairs=6), "pairs"), (dict(width=0), "width"),
     (dict(dropout=1.0), "dropout"), (dict(activation="elu"), "activation"),
-    (dict(depth_fraction=1.0), "depth_fraction")])
+    (dict(depth_fraction=1.0), "depth_fraction"), (dict(init_depth=-1.0), "init_depth"),
+    (dict(init_depth=float("nan")), "init_depth")])
 def test_bad_constructor_arguments(kwargs, word):
     with pytest.raises(ValueError, match=word):
         DepthCompletionNet(**kwargs)
