@@ -83,7 +83,8 @@ def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,
     common = ["--threads", str(threads), "-w", "1", "--no-progress"]
     val = [] if n_val is None else ["--max-val-samples", str(n_val)]
     lr_step = lr_step_epochs(n_epochs)
-    train = ["-l", "18", "--width", str(width), "--lr", f"{lr:g}", "--lr-step", str(lr_step), "--lr-gamma", "0.5",
+    train = ["-l", "18", "--width", str(width), "--init-depth", "auto",
+             "--lr", f"{lr:g}", "--lr-step", str(lr_step), "--lr-gamma", "0.5",
              "-b", str(n_batch),
              "--epochs", str(n_epochs), "--max-train-samples", str(n_train), "--no-tensorboard",
              "--vis-samples", "0", "--crop", *map(str, train_crop_hw), *common, *val]
@@ -91,7 +92,8 @@ def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,
     eval_text = "the whole frame" if eval_crop_hw is None else f"crop {eval_crop_hw[0]}x{eval_crop_hw[1]}"
     return Scale("cpu", tuple(train), tuple(evaluate), width, 18,
                  f"CPU scale: synthetic set, ResNet-18 width {width}, {n_train} train samples x {n_epochs} epochs, "
-                 f"batch {n_batch}, Adam lr {lr:g} halved every {lr_step} epochs, training crop {train_crop_hw[0]}x{train_crop_hw[1]}, "
+                 f"batch {n_batch}, Adam lr {lr:g} halved every {lr_step} epochs, output bias from the median LiDAR depth "
+                 f"(--init-depth auto), training crop {train_crop_hw[0]}x{train_crop_hw[1]}, "
                  f"evaluation on {eval_text}, fp32, {threads} threads")
 
 
@@ -148,6 +150,8 @@ def base_parser(description: str, experiment: str, cpu_defaults: Mapping[str, in
                              f"{CPU_TRAIN_CROP_HW[0]} {CPU_TRAIN_CROP_HW[1]}: the full height, 40 %% of the width)")
     parser.add_argument("--eval-crop", type=int, nargs=2, default=None, metavar=("H", "W"),
                         help="cpu scale: crop of the evaluation frames (default: the whole frame)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="cpu scale: torch threads of every run (default 2; 1 when two scripts share 2 cores)")
     parser.add_argument("--publish", type=Path, default=None,
                         help="also copy the tables and plots to this folder (e.g. docs/results)")
     return parser
@@ -170,7 +174,8 @@ def resolve_scale(args: argparse.Namespace, cpu_defaults: Mapping[str, int]) -> 
     return cpu_scale(args.train_samples or cpu_defaults["train_samples"], args.epochs or cpu_defaults["epochs"],
                      args.val_samples or cpu_defaults["val_samples"],
                      train_crop_hw=tuple(args.train_crop) if args.train_crop else CPU_TRAIN_CROP_HW,
-                     eval_crop_hw=tuple(args.eval_crop) if args.eval_crop else None)
+                     eval_crop_hw=tuple(args.eval_crop) if args.eval_crop else None,
+                     threads=args.threads)
 
 
 def output_folder(args: argparse.Namespace, experiment: str) -> Path:

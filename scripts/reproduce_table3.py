@@ -5,7 +5,8 @@
 
 Trains the rgbd network three ways -- photometric loss only (``-m photo``), self-supervised
 (``-m sparse+photo``: sparse LiDAR + photometric + smoothness) and supervised (``-m dense``: semi-dense
-GT) -- and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
+GT) -- plus a fourth row beyond the paper (self-supervised with ``--drop-input-points 0.5 --w-smooth 0.5``,
+the quick start's training aids), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
 and IP-Basic on the same frames. On the synthetic set three regions are scored: (a) the semi-dense GT
 (the paper's protocol), (b) the dense GT over the whole frame, (c) the dense GT above the topmost
 semi-dense GT row, where the paper argues (a) underrates self-supervision. Writes
@@ -20,8 +21,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
 CPU_DEFAULTS = {"train_samples": 200, "epochs": 6, "val_samples": 50}
-METHODS = (("photo", "photometric only", 1901), ("sparse+photo", "self-supervised (sparse + photo)", 1385),
-           ("dense", "supervised (semi-dense GT)", 879))  # paper: KITTI val RMSE (mm), Table 3
+# Beyond the paper: the training aids of the README's quick start (main.py --help, "loss").
+AIDS = ("--drop-input-points", "0.5", "--w-smooth", "0.5")
+# (run key, train mode, title, paper KITTI val RMSE in mm (Table 3) or None, extra main.py options)
+METHODS = (("photo", "photo", "photometric only", 1901, ()),
+           ("sparse+photo", "sparse+photo", "self-supervised (sparse + photo)", 1385, ()),
+           ("sparse+photo+aids", "sparse+photo", "self-supervised + input-point dropout 0.5, w_smooth 0.5 (ours)",
+            None, AIDS),
+           ("dense", "dense", "supervised (semi-dense GT)", 879, ()))
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae")
 
 
@@ -34,9 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     runner = xu.Runner(out, xu.data_args(args.scale, args.data_folder, args.cache_dir))
     pose_cache = out / "pose_cache"
     runs = {}
-    for mode, _, _ in METHODS:
-        train = [*scale.train_args, "-m", mode, "-i", "rgbd", "--seed", str(args.seed), "--pose-cache", str(pose_cache)]
-        runs[mode] = runner.train_and_evaluate(f"{mode.replace('+', '_')}-rgbd", train, scale.eval_args, val="select")
+    for key, mode, _, _, extra in METHODS:
+        train = [*scale.train_args, "-m", mode, "-i", "rgbd", "--seed", str(args.seed), "--pose-cache", str(pose_cache),
+                 *extra]
+        runs[key] = runner.train_and_evaluate(f"{key.replace('+', '_')}-rgbd", train, scale.eval_args, val="select")
     baselines = runner.baselines("baselines", scale.eval_args, val="select")
     pnp = xu.pnp_success_rate(pose_cache)
     files = write_table(out / "results", runs, baselines, pnp, scale, args, timer.elapsed(), argv)
@@ -47,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def rows_for(region: str, runs: dict, baselines: dict, with_paper: bool) -> list[list[str]]:
     rows = []
-    for mode, title, paper_rmse in METHODS:
-        cells = [title, *xu.metric_cells(runs[mode]["results"].get(region), METRIC_KEYS)]
-        rows.append(cells + ([str(paper_rmse)] if with_paper else []))
+    for key, _, title, paper_rmse, _ in METHODS:
+        cells = [title, *xu.metric_cells(runs[key]["results"].get(region), METRIC_KEYS)]
+        rows.append(cells + (["-" if paper_rmse is None else str(paper_rmse)] if with_paper else []))
     for key in xu.BASELINES:
         cells = [xu.BASELINE_TITLES[key], *xu.metric_cells(baselines["results"][key].get(region), METRIC_KEYS)]
         paper = (f"{xu.IP_BASIC_PUBLISHED['rmse']:.2f} (test)" if key == "ip_basic" else "-")
@@ -59,10 +67,10 @@ def rows_for(region: str, runs: dict, baselines: dict, with_paper: bool) -> list
 
 def findings(runs: dict, baselines: dict) -> list[str]:
     """Statements computed from the numbers (never assumed)."""
-    titles = {mode: title for mode, title, _ in METHODS}
+    titles = {key: title for key, _, title, _, _ in METHODS}
     out = []
     for label, region in zip("abc", xu.REGIONS):
-        rmse = {mode: (runs[mode]["results"].get(region) or {}).get("rmse") for mode, _, _ in METHODS}
+        rmse = {key: (runs[key]["results"].get(region) or {}).get("rmse") for key, *_ in METHODS}
         if any(v is None for v in rmse.values()):
             continue
         order = sorted(rmse, key=rmse.get)
@@ -80,6 +88,11 @@ def findings(runs: dict, baselines: dict) -> list[str]:
         if ip is not None:
             beaten = [titles[m].split(" (")[0] for m in order if rmse[m] < ip]
             line += (f"; IP-Basic {ip:.0f} mm is beaten by " + (", ".join(beaten) if beaten else "no network"))
+        nearest = (baselines["results"]["nearest"].get(region) or {}).get("rmse")
+        if nearest is not None:
+            beaten = [titles[m].split(" (")[0] for m in order if rmse[m] < nearest]
+            line += (f"; nearest-neighbour fill {nearest:.0f} mm is beaten by "
+                     + (", ".join(beaten) if beaten else "no network"))
         out.append(line + ".")
     return out
 
@@ -115,7 +128,7 @@ def write_table(folder: Path, runs: dict, baselines: dict, pnp: dict, scale: xu.
     md = folder / "table3.md"
     md.write_text("\n".join(lines) + "\n")
     data = xu.write_json(folder / "table3.json", {"runs": runs, "baselines": baselines, "pnp": pnp,
-                                                   "paper_rmse_mm": {m: p for m, _, p in METHODS},
+                                                   "paper_rmse_mm": {k: p for k, _, _, p, _ in METHODS if p is not None},
                                                    "ip_basic_published": xu.IP_BASIC_PUBLISHED})
     return [md, data]
 
