@@ -31,6 +31,9 @@ LOSS_PRESETS = {
     "ours": {"photo_ssim": True},
 }
 DEFAULT_SMOOTH = "second"
+# Options a preset may set to a value; their own default applies when neither the command line nor the
+# preset gives one (the parser's default is None so that an explicit value always wins over the preset).
+PRESET_VALUE_DEFAULTS = {"smooth": DEFAULT_SMOOTH, "w_smooth": 0.1, "drop_input_points": 0.0}
 
 EPILOG = """\
 examples:
@@ -222,14 +225,16 @@ def _add_loss_options(group) -> None:
     group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2"),
                        help="depth loss (dense / sparse modes)")
     group.add_argument("--w-photo", type=float, default=0.1, help="photometric loss weight (beta1)")
-    group.add_argument("--w-smooth", type=float, default=0.1, help="smoothness loss weight (beta2)")
+    group.add_argument("--w-smooth", type=float, default=None,
+                       help="smoothness loss weight (beta2; default 0.1, or the --loss-preset's)")
     group.add_argument("--photo-scales", type=int, nargs="+", default=None, metavar="S",
                        help="downsampling factors of the multi-scale photometric loss "
                             "(default: the criterion's, 2 4 8 16 32)")
-    group.add_argument("--drop-input-points", type=float, default=0.0, metavar="F",
+    group.add_argument("--drop-input-points", type=float, default=None, metavar="F",
                        help="training only: hide a random fraction F of each sample's LiDAR points from the "
                             "network input while the depth loss still scores them, so sparse-depth supervision "
-                            "teaches interpolation instead of copying (beyond the paper; 0 = off)")
+                            "teaches interpolation instead of copying (beyond the paper; default 0 = off, or the "
+                            "--loss-preset's)")
     group.add_argument("--loss-preset", default="paper", choices=sorted(LOSS_PRESETS),
                        help="self-supervised loss: paper = the paper's (every switch below off), ours = "
                             + " + ".join(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
@@ -347,9 +352,9 @@ def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]
 def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     """Resolve defaults that depend on other options; ValueError naming the option when inconsistent."""
     _check_actions(args)
+    apply_loss_preset(args)
     _check_ranges(args)
     check_layout(args)
-    apply_loss_preset(args)
     if args.train_mode.endswith("photo") and "d" not in args.input:
         raise ValueError(f"--train-mode {args.train_mode} needs sparse depth in the input (PnP poses use "
                          f"it): use --input d, rgbd or gd, not --input {args.input}")
@@ -401,13 +406,15 @@ def check_layout(args: argparse.Namespace) -> None:
 
 
 def apply_loss_preset(args: argparse.Namespace) -> None:
-    """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth."""
+    """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth,
+    --w-smooth and --drop-input-points (an explicit value wins over the preset's)."""
     preset = LOSS_PRESETS[args.loss_preset]
     for name, value in preset.items():
         if isinstance(value, bool):
             setattr(args, name, getattr(args, name) or value)
-    if args.smooth is None:
-        args.smooth = preset.get("smooth", DEFAULT_SMOOTH)
+    for name, default in PRESET_VALUE_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, preset.get(name, default))
 
 
 def _check_actions(args: argparse.Namespace) -> None:

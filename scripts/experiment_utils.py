@@ -65,7 +65,7 @@ class Scale:
 
 
 CPU_TRAIN_CROP_HW = (96, 128)
-CPU_LR = 5e-3
+CPU_LR = 2e-3
 
 
 def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,

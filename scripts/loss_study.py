@@ -11,8 +11,9 @@ full frame and over the top region without LiDAR) and the time per step from the
 Datasets: the embedded synthetic KITTI set (``static``: parked cars only) and the same scenes with
 ``--moving-cars`` cars driving (``moving``), both generated once into ``--cache-dir``.
 Variants: ``paper`` (every switch off), one switch each (``ssim``, ``min_reproj``, ``automask``,
-``edge1``, ``outlier``), the three switches that lowered the semi-dense RMSE together (``combo``)
-and the preset ``ours`` (``--loss-preset ours``).
+``edge1``, ``outlier``, ``smooth05`` = ``--w-smooth 0.5``, ``drop05`` = ``--drop-input-points 0.5``)
+and the preset ``ours`` (``--loss-preset ours``). Every run starts with ``--init-depth auto`` (an
+initialisation, not a loss: it lets 60-step runs reach the scene's depth range).
 
 ``--time-steps N`` times one training step (forward, loss, backward, Adam) of every variant on the
 same real batch, interleaving the variants over N rounds (medians), so that the load of other
@@ -48,7 +49,8 @@ VARIANTS = {
     "automask": ["--photo-automask"],
     "edge1": ["--smooth", "edge1"],
     "outlier": ["--sparse-outlier-removal"],
-    "combo": ["--photo-ssim", "--photo-min-reproj", "--sparse-outlier-removal"],
+    "smooth05": ["--w-smooth", "0.5"],
+    "drop05": ["--drop-input-points", "0.5"],
     "ours": ["--loss-preset", "ours"],
 }
 DATASETS = ("static", "moving")
@@ -66,14 +68,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--moving-cars", type=int, default=4, help="moving cars per drive of the 'moving' set")
-    parser.add_argument("--width", type=int, default=8, help="ResNet-18 conv1 width")
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--epochs", type=int, default=2)
-    parser.add_argument("--max-train-samples", type=int, default=200)
-    parser.add_argument("--max-val-samples", type=int, default=50)
-    parser.add_argument("--lr", type=float, default=5e-3)
-    parser.add_argument("--lr-step", type=int, default=1, help="epochs between learning-rate decays")
-    parser.add_argument("--lr-gamma", type=float, default=0.3)
+    parser.add_argument("--width", type=int, default=16, help="ResNet-18 conv1 width")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--max-train-samples", type=int, default=160)
+    parser.add_argument("--max-val-samples", type=int, default=40)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--lr-step", type=int, default=100, help="epochs between learning-rate decays")
+    parser.add_argument("--lr-gamma", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each training")
     parser.add_argument("--workers", type=int, default=1, help="data loading workers of each training")
@@ -97,7 +99,7 @@ def dataset_root(name: str, args: argparse.Namespace) -> Path:
 def train_argv(data_folder: Path, result_dir: Path, variant: str, args: argparse.Namespace) -> list[str]:
     """main.py command line of one run."""
     return ["--data-folder", str(data_folder), "--result-dir", str(result_dir), "--run-name", variant,
-            "-m", "sparse+photo", "-i", "rgbd", "-l", "18", "--width", str(args.width),
+            "-m", "sparse+photo", "-i", "rgbd", "-l", "18", "--width", str(args.width), "--init-depth", "auto",
             "-b", str(args.batch_size), "--epochs", str(args.epochs), "--lr", f"{args.lr:g}",
             "--lr-step", str(args.lr_step), "--lr-gamma", f"{args.lr_gamma:g}", "--seed", str(args.seed),
             "--max-train-samples", str(args.max_train_samples), "--max-val-samples", str(args.max_val_samples),

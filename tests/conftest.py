@@ -7,6 +7,17 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 REALDATA = REPO_ROOT.parent / "shared" / "realdata"
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test (two shared cores: more threads oversubscribe them, 10x slower).
+    Test modules that train networks opt in with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n_threads)
+
+
 def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")
 

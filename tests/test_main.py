@@ -44,13 +44,7 @@ def tiny_root(tmp_path_factory):
     return tiny_dataset_root(tmp_path_factory)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two shared cores: one torch thread avoids oversubscription (10x slowdowns)."""
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n_threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ============================================================================ options

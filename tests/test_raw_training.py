@@ -31,13 +31,7 @@ def raw_root(tmp_path_factory) -> Path:
     return ensure_synthetic_dataset(tmp_path_factory.getbasetemp() / "s2d_raw_cache", SyntheticConfig(**MINI_RAW))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two shared cores: one torch thread avoids oversubscription."""
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n_threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def cpu_args(data_folder: Path, result_dir: Path, *extra: str) -> list[str]:
