@@ -28,7 +28,7 @@ DATA_LAYOUTS = ("kitti", "kitti_raw", "folder")
 # beat every other switch and the combinations tried).
 LOSS_PRESETS = {
     "paper": {},
-    "ours": {"photo_ssim": True},
+    "ours": {"photo_ssim": True, "drop_input_points": 0.5, "w_smooth": 0.5},
 }
 DEFAULT_SMOOTH = "second"
 # Options a preset may set to a value; their own default applies when neither the command line nor the
