@@ -46,7 +46,7 @@ def assert_timed_case(row: dict) -> None:
 def test_levers_section_inline():
     # modality "d" (width 32): 4x fewer FLOPs, as bf16 convolutions are slow on CPUs without AMX
     out = run_script("--sections", "levers", "--modality", "d", "--no-isolate", "--no-compile",
-                     "--lever-modes", "infer,train", "--levers", "amp_bf16,channels_last", *TINY)
+                     "--lever-modes", "infer,train", "--levers", "amp_bf16,channels_last", *TINY, timeout=300)
     assert set(out) >= {"config", "machine", "peaks", "flops", "levers", "targets"}
     assert out["machine"]["device"] == "cpu" and "amx_bf16" in out["machine"]["cpu_flags"]
     assert out["peaks"]["fp32"]["n"] == 128 and out["peaks"]["bf16"]["flops_per_s"] > 0
