@@ -213,6 +213,13 @@ def write_results(folder: Path, curves: list[dict], runs: dict, baselines: dict,
     return [md, data, plot]
 
 
+def rmse_ratios(numerator: dict, denominator: dict, levels) -> dict:
+    """{level: RMSE of ``numerator`` / RMSE of ``denominator``} over the levels both curves have."""
+    top = {k: y for k, _, y in numerator["points"]}
+    bottom = {k: y for k, _, y in denominator["points"]}
+    return {k: top[k] / bottom[k] for k in levels if k in top and k in bottom and bottom[k]}
+
+
 def findings(curves: list[dict], pnp: dict, levels, n_total: int) -> list[str]:
     """The paper's claims, checked against these numbers."""
     out = []
@@ -236,9 +243,7 @@ def findings(curves: list[dict], pnp: dict, levels, n_total: int) -> list[str]:
                        f"{len(wins)} of {len(compared)} sparse levels ({', '.join(f'{k} beams' for k in compared)}).")
     d_c, rgbd_c = by.get(("dense", "d", "beams")), by.get(("dense", "rgbd", "beams"))
     if d_c and rgbd_c:
-        d_y = {k: y for k, _, y in d_c["points"]}
-        r_y = {k: y for k, _, y in rgbd_c["points"]}
-        gains = {k: d_y[k] / r_y[k] for k in levels if k in d_y and k in r_y}
+        gains = rmse_ratios(d_c, rgbd_c, levels)
         if gains:
             text = ", ".join(f"{k} beams {g:.2f}" for k, g in gains.items())
             most = max(gains, key=gains.get)
@@ -251,9 +256,7 @@ def findings(curves: list[dict], pnp: dict, levels, n_total: int) -> list[str]:
                    f"{SELF_SUP_MIN_BEAMS} scan lines because PnP fails.")
         self_c, sup_c = by.get(("sparse+photo", "rgbd", "beams")), by.get(("dense", "rgbd", "beams"))
         if self_c and sup_c:
-            s_y = {k: y for k, _, y in self_c["points"]}
-            u_y = {k: y for k, _, y in sup_c["points"]}
-            ratio = {k: s_y[k] / u_y[k] for k in levels if k in s_y and k in u_y and u_y[k]}
+            ratio = rmse_ratios(self_c, sup_c, levels)
             if ratio:
                 out.append("self-supervised / supervised RMSE (rgbd, scan lines): "
                            + ", ".join(f"{k} beams {r:.2f}" for k, r in ratio.items()) + ".")
