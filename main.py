@@ -163,13 +163,14 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path)
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {exc}") from None
 
 
-def model_kwargs(args: Namespace, init_depth: float | None = None) -> dict[str, Any]:
-    """DepthCompletionNet constructor arguments from the options; ``init_depth`` (metres) replaces
-    ``--init-depth`` (needed when that is "auto", which only the training set can resolve)."""
-    if init_depth is None:
-        init_depth = getattr(args, "init_depth", 0.0)
-        if init_depth == "auto":
-            raise ValueError("--init-depth auto must be resolved from the training set first (auto_init_depth)")
+def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:
+    """DepthCompletionNet constructor arguments from the options; ``--init-depth auto`` is resolved
+    from ``train_set`` (``auto_init_depth``), which it then needs."""
+    init_depth = getattr(args, "init_depth", 0.0)
+    if init_depth == "auto":
+        if train_set is None:
+            raise ValueError("--init-depth auto must be resolved from the training set (pass train_set)")
+        init_depth = auto_init_depth(train_set)
     width, depth_fraction = args.width, 0.25
     if args.split is not None:
         n_depth, n_image = args.split
@@ -188,12 +189,16 @@ def auto_init_depth(dataset, n_samples: int = 16) -> float:
         raise InputError("--init-depth auto: the training set is empty")
     n_used = min(n_samples, n_total)
     indices = sorted({round(i * (n_total - 1) / max(1, n_used - 1)) for i in range(n_used)})
+    read_depth = getattr(dataset, "input_depth", None)  # FrameDataset: no nearby frames, no PnP
     values = []
     for index in indices:
-        sample = dataset[index]
-        depth = sample.get("d", sample.get("gt"))
-        if depth is None:
-            raise InputError("--init-depth auto needs sparse depth (input d) or ground truth in the samples")
+        if read_depth is not None:
+            depth = read_depth(index)
+        else:
+            sample = dataset[index]
+            depth = sample.get("d", sample.get("gt"))
+            if depth is None:
+                raise InputError("--init-depth auto needs sparse depth (input d) or ground truth in the samples")
         depth = torch.as_tensor(depth)
         values.append(depth[depth > 0].float())
     valid = torch.cat(values)
@@ -489,8 +494,7 @@ class Trainer:
                 raise InputError(f"--resume {self.args.resume}: the checkpoint's network takes input "
                                  f"{net.modality!r}, not --input {self.args.input}")
         else:
-            init_depth = auto_init_depth(self.train_set) if self.args.init_depth == "auto" else None
-            net = DepthCompletionNet(**model_kwargs(self.args, init_depth))
+            net = DepthCompletionNet(**model_kwargs(self.args, self.train_set))
         if self.args.sync_bn and self.ctx.distributed:
             if self.device.type != "cuda":
                 raise InputError("--sync-bn needs CUDA (PyTorch's SyncBatchNorm is GPU-only); omit it on CPUs")

@@ -493,8 +493,7 @@ class FrameDataset(Dataset):
         for keys, near in zip(NEAR_KEYS, nears):
             arrays[keys[0]] = near.rgb
 
-        crop_hw = self.config.crop_hw or T.auto_crop_hw(arrays["rgb"].shape[:2])
-        top, left = T.bottom_crop_box(arrays["rgb"].shape[:2], crop_hw)
+        top, left, crop_hw = self._crop_box(arrays["rgb"].shape[:2])
         arrays, K = T.crop_sample(arrays, K, top, left, crop_hw)
         poses = [near.pose for near in nears]
         if self.is_train:
@@ -512,6 +511,20 @@ class FrameDataset(Dataset):
         sample.update(self._extra_items(record))
         sample["name"] = record.name
         return sample
+
+    def input_depth(self, index: int) -> np.ndarray:
+        """The input LiDAR ``d`` of sample ``index`` as ``__getitem__`` crops it (h x w metres, 0 = none),
+        without the nearby frames, their PnP poses or augmentation (a flip keeps its values)."""
+        record = self.samples[range(len(self.samples))[index]]
+        arrays = self._sparsify_input(record, self._load_arrays(record), np.asarray(record.K, dtype=np.float64))
+        top, left, crop_hw = self._crop_box(arrays["d"].shape[:2])
+        return T.crop_array(arrays["d"], top, left, crop_hw)
+
+    def _crop_box(self, image_hw: tuple[int, int]) -> tuple[int, int, tuple[int, int]]:
+        """(top, left, crop h x w) of the bottom-centred crop of a full-size image of ``image_hw``."""
+        crop_hw = self.config.crop_hw or T.auto_crop_hw(image_hw)
+        top, left = T.bottom_crop_box(image_hw, crop_hw)
+        return top, left, crop_hw
 
     # -- hooks -----------------------------------------------------------------------------------
     def _load_arrays(self, record: SampleRecord) -> dict[str, np.ndarray]:

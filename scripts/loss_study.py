@@ -202,8 +202,7 @@ def time_variants(data_folder: Path, args: argparse.Namespace) -> dict[str, dict
     loader_args = options.parse_args(train_argv(data_folder, args.result_dir, "paper", args) + ["--photo-min-reproj"])
     dataset = s2d_main.build_dataset(loader_args, "train", "rgbd", data_folder)
     batch = default_collate([dataset[i] for i in range(args.batch_size)])
-    init_depth = s2d_main.auto_init_depth(dataset) if loader_args.init_depth == "auto" else None
-    net = s2d_main.DepthCompletionNet(**s2d_main.model_kwargs(loader_args, init_depth)).train()
+    net = s2d_main.DepthCompletionNet(**s2d_main.model_kwargs(loader_args, dataset)).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=0.0)  # lr 0: every round times the same network
     criteria = {v: s2d_main.build_criterion(a) for v, a in variant_args.items()}
     times: dict[str, list[float]] = {v: [] for v in criteria}

@@ -84,15 +84,12 @@ def findings(runs: dict, baselines: dict) -> list[str]:
             ratio = rmse["sparse+photo"] / rmse["dense"]
             line += (f"; self-supervised / supervised = {ratio:.2f} (on (a) {ratio_a:.2f}): "
                      f"the gap {'shrinks' if ratio < ratio_a else 'does not shrink'} away from the semi-dense GT")
-        ip = (baselines["results"]["ip_basic"].get(region) or {}).get("rmse")
-        if ip is not None:
-            beaten = [titles[m].split(" (")[0] for m in order if rmse[m] < ip]
-            line += (f"; IP-Basic {ip:.0f} mm is beaten by " + (", ".join(beaten) if beaten else "no network"))
-        nearest = (baselines["results"]["nearest"].get(region) or {}).get("rmse")
-        if nearest is not None:
-            beaten = [titles[m].split(" (")[0] for m in order if rmse[m] < nearest]
-            line += (f"; nearest-neighbour fill {nearest:.0f} mm is beaten by "
-                     + (", ".join(beaten) if beaten else "no network"))
+        for key in ("ip_basic", "nearest"):
+            baseline = (baselines["results"][key].get(region) or {}).get("rmse")
+            if baseline is not None:
+                beaten = [titles[m].split(" (")[0] for m in order if rmse[m] < baseline]
+                line += (f"; {xu.BASELINE_TITLES[key]} {baseline:.0f} mm is beaten by "
+                         + (", ".join(beaten) if beaten else "no network"))
         out.append(line + ".")
     return out
 
