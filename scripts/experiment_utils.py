@@ -8,7 +8,7 @@
 - Tables (``markdown_table``, ``blank_repeats``), the power-law fit (``fit_power_law``) and a log-log
   line plot drawn with OpenCV (``draw_loglog_plot``; no matplotlib).
 
-Metrics follow metrics.py: RMSE / MAE in mm, iRMSE / iMAE in 1/km; regions as main.REGION_TITLES
+Metrics follow metrics.py: RMSE / MAE in mm, iRMSE / iMAE in 1/km; regions as evaluate.REGION_TITLES
 ("gt" = semi-dense GT, "dense" = synthetic dense GT over the frame, "top" = dense GT above the first
 semi-dense GT row).
 """
@@ -302,16 +302,17 @@ def evaluate_baselines(argv: Sequence[str]) -> tuple[dict[str, dict], int, float
         ({"nearest": {region: metrics}, "ip_basic": {...}}, number of frames, mean valid input pixels per frame).
     """
     import torch
-    import main
     import options
+    import wiring
+    from evaluate import EvaluationAccumulator
     from baselines import ip_basic_fill, nearest_fill
 
     args = options.parse_args(list(argv))
-    data_folder = main.resolve_data_folder(args)
+    data_folder = wiring.resolve_data_folder(args)
     split = "select" if args.val == "select" else "val"
-    dataset = main.build_dataset(args, split, "d", data_folder)
+    dataset = wiring.build_dataset(args, split, "d", data_folder)
     fills = {"nearest": nearest_fill, "ip_basic": ip_basic_fill}
-    accumulators = {key: main.EvaluationAccumulator() for key in fills}
+    accumulators = {key: EvaluationAccumulator() for key in fills}
     n_points = []
     for index in range(len(dataset)):
         sample = dataset[index]

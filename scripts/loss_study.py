@@ -88,7 +88,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def dataset_root(name: str, args: argparse.Namespace) -> Path:
     """The synthetic set of ``name`` ('static' = the default set, 'moving' = with moving cars)."""
-    from dataloaders.synthetic_kitti import SyntheticConfig, ensure_synthetic_dataset
+    from synthetic import SyntheticConfig, ensure_synthetic_dataset
     config = SyntheticConfig(moving_cars=args.moving_cars if name == "moving" else 0)
     cache = args.cache_dir or options.default_cache_dir()
     print(f"[{name}] synthetic set (moving_cars={config.moving_cars}) in {cache} (generated on first use)",
@@ -194,24 +194,25 @@ def time_variants(data_folder: Path, args: argparse.Namespace) -> dict[str, dict
     """
     import statistics
     import torch
-    import main as s2d_main
+    import wiring
+    from model import DepthCompletionNet
     from torch.utils.data import default_collate
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     variant_args = {v: options.parse_args(train_argv(data_folder, args.result_dir, v, args)) for v in args.variants}
     loader_args = options.parse_args(train_argv(data_folder, args.result_dir, "paper", args) + ["--photo-min-reproj"])
-    dataset = s2d_main.build_dataset(loader_args, "train", "rgbd", data_folder)
+    dataset = wiring.build_dataset(loader_args, "train", "rgbd", data_folder)
     batch = default_collate([dataset[i] for i in range(args.batch_size)])
-    net = s2d_main.DepthCompletionNet(**s2d_main.model_kwargs(loader_args, dataset)).train()
+    net = DepthCompletionNet(**wiring.model_kwargs(loader_args, dataset)).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=0.0)  # lr 0: every round times the same network
-    criteria = {v: s2d_main.build_criterion(a) for v, a in variant_args.items()}
+    criteria = {v: wiring.build_criterion(a) for v, a in variant_args.items()}
     times: dict[str, list[float]] = {v: [] for v in criteria}
     names = list(criteria)
     for round_index in range(args.time_steps + 1):  # round 0 warms up
         order = names[round_index % len(names):] + names[:round_index % len(names)]
         for variant in order:
             t_start = time.perf_counter()
-            pred = net(s2d_main.model_inputs(batch, "rgbd"))
+            pred = net(wiring.model_inputs(batch, "rgbd"))
             total, _ = criteria[variant](pred, batch)
             optimizer.zero_grad(set_to_none=True)
             total.backward()

@@ -105,10 +105,10 @@ def check_beam_count(args, data: list[str], n_total: int) -> None:
     """On the synthetic set, --beams-total must be the generated LiDAR's beam count."""
     if args.scale != "cpu" or args.data_folder is not None:
         return
-    import main
+    import wiring
     import options
     from dataloaders.kitti_loader import synthetic_beam_count
-    root = main.resolve_data_folder(options.parse_args(data))
+    root = wiring.resolve_data_folder(options.parse_args(data))
     n_beams = synthetic_beam_count(Path(root))
     if n_beams is not None and n_beams != n_total:
         raise SystemExit(f"the synthetic set in {root} has {n_beams} beams; pass --beams-total {n_beams} "

@@ -14,8 +14,8 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 import helper
-import main
 import options
+from trainer import Trainer
 from tests.test_main import tiny_args, tiny_dataset_root
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -40,7 +40,7 @@ def _ddp_worker(rank: int, port: int, argv: list[str], out_dir: str) -> None:
     torch.set_num_threads(1)
     ctx = helper.init_distributed(force_cpu=True)
     try:
-        trainer = main.Trainer(options.parse_args(argv), ctx)
+        trainer = Trainer(options.parse_args(argv), ctx)
         exit_code = trainer.train()
         flat = torch.cat([p.detach().flatten() for p in trainer.net.parameters()])
         gathered = [torch.zeros_like(flat) for _ in range(WORLD_SIZE)]

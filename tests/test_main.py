@@ -16,9 +16,14 @@ import torch
 from torch import nn
 from torch.utils.data import default_collate
 
+import evaluate
 import helper
 import main
 import options
+import predict
+import wiring
+from model import DepthCompletionNet
+from trainer import NonFiniteLossError, Trainer
 from dataloaders.depth_io import read_depth_png, write_depth_png, write_rgb
 
 TINY_SYNTHETIC = dict(n_drives=2, n_frames=14, height=40, width=128, workers=1)
@@ -28,7 +33,7 @@ CPU = helper.DistContext(rank=0, world_size=1, local_rank=0, device=torch.device
 
 def tiny_dataset_root(tmp_path_factory) -> Path:
     """The tiny synthetic set, generated on first use in this pytest session (shared by test files)."""
-    from dataloaders.synthetic_kitti import SyntheticConfig, ensure_synthetic_dataset
+    from synthetic import SyntheticConfig, ensure_synthetic_dataset
     return ensure_synthetic_dataset(tmp_path_factory.getbasetemp() / "s2d_synthetic_cache",
                                     SyntheticConfig(**TINY_SYNTHETIC))
 
@@ -93,11 +98,11 @@ def test_init_depth_option_and_auto_median(capsys):
     samples = [{"d": d.clone()} for _ in range(3)]
     samples[0]["d"][0, 0, :3] = torch.tensor([1.0, 2.0, 9.0])
     samples[2]["d"][0, 1, :2] = torch.tensor([4.0, 5.0])
-    assert main.auto_init_depth(samples) == 4.0  # median of 1, 2, 4, 5, 9 (lower median, torch)
-    with pytest.raises(main.InputError, match="no valid depth"):
-        main.auto_init_depth([{"d": d}])
+    assert wiring.auto_init_depth(samples) == 4.0  # median of 1, 2, 4, 5, 9 (lower median, torch)
+    with pytest.raises(wiring.InputError, match="no valid depth"):
+        wiring.auto_init_depth([{"d": d}])
     with pytest.raises(ValueError, match="auto"):
-        main.model_kwargs(options.parse_args(["--init-depth", "auto"]))
+        wiring.model_kwargs(options.parse_args(["--init-depth", "auto"]))
 
 
 def test_drop_input_points_hides_points_from_the_input_only(capsys):
@@ -105,23 +110,23 @@ def test_drop_input_points_hides_points_from_the_input_only(capsys):
     d = torch.rand(2, 1, 40, 50) * 20 + 1
     d[:, :, ::2] = 0  # half the pixels have no LiDAR
     batch = {"d": d, "rgb": torch.zeros(2, 3, 40, 50)}
-    dropped = main.drop_input_points(batch, 0.3)
+    dropped = wiring.drop_input_points(batch, 0.3)
     assert dropped["rgb"] is batch["rgb"] and torch.equal(batch["d"], d)  # the loss target is untouched
     kept = dropped["d"] > 0
     assert torch.equal(dropped["d"][kept], d[kept])  # surviving points keep their depth
     assert not kept[d <= 0].any()
     share_dropped = 1 - kept.sum().item() / (d > 0).sum().item()
     assert 0.25 < share_dropped < 0.35
-    assert torch.equal(main.drop_input_points(batch, 0.0)["d"], d)
+    assert torch.equal(wiring.drop_input_points(batch, 0.0)["d"], d)
     with pytest.raises(SystemExit):
         options.parse_args(["--drop-input-points", "1.0"])
     assert "--drop-input-points" in capsys.readouterr().err
 
 
 def test_split_sets_the_conv1_branches():
-    kwargs = main.model_kwargs(options.parse_args(["-i", "rgbd", "--split", "32", "32"]))
+    kwargs = wiring.model_kwargs(options.parse_args(["-i", "rgbd", "--split", "32", "32"]))
     assert kwargs["width"] == 64 and kwargs["depth_fraction"] == 0.5
-    net = main.DepthCompletionNet(**{**kwargs, "layers": 18})
+    net = DepthCompletionNet(**{**kwargs, "layers": 18})
     assert net.conv1_d[0].out_channels == 32 and net.conv1_img[0].out_channels == 32
 
 
@@ -140,7 +145,7 @@ def photometric_batch(root: Path, n_batch: int = 2) -> dict:
     """Consecutive synthetic frames with their true relative pose (PnP fails on 40 x 128 images):
     ``rgb_near`` = frame t + 1, ``pose`` = T_{t -> t+1} from the generator's camera poses."""
     from dataloaders.kitti_loader import KittiDepth, LoaderConfig
-    from dataloaders.synthetic_kitti import read_poses
+    from synthetic import read_poses
     from inverse_warp import relative_pose
     dataset = KittiDepth(root, "train", LoaderConfig(modality="rgbd", hflip=False, jitter=0.0))
     records = dataset.samples
@@ -165,7 +170,7 @@ def test_loss_decreases_on_a_fixed_batch(mode, tiny_root, tmp_path):
     """train -> process_batch -> compute_losses -> optimise on one batch: the loss falls."""
     args = options.parse_args(tiny_args(tiny_root, tmp_path, "-m", mode, "-i", "rgbd", "--lr", "1e-3",
                                         "--no-tensorboard", "--max-val-samples", "1"))
-    trainer = main.Trainer(args, CPU)
+    trainer = Trainer(args, CPU)
     batch = photometric_batch(tiny_root)
     if mode == "photo":
         assert trainer.compute_losses(torch.full_like(batch["d"], 10.0), batch)[1]["photo"] > 0
@@ -186,14 +191,14 @@ def test_loss_decreases_on_a_fixed_batch(mode, tiny_root, tmp_path):
 def test_non_finite_loss_skips_the_step_then_stops(tiny_root, tmp_path):
     args = options.parse_args(tiny_args(tiny_root, tmp_path, "-m", "dense", "--no-tensorboard",
                                         "--max-nonfinite", "3", "--max-val-samples", "1"))
-    trainer = main.Trainer(args, CPU)
+    trainer = Trainer(args, CPU)
     before = [p.detach().clone() for p in trainer.net.parameters()]
     nan_loss = next(trainer.net.parameters()).sum() * float("nan")
     with pytest.warns(UserWarning, match="non-finite loss"):
         assert not trainer.optimise(nan_loss)
         assert not trainer.optimise(nan_loss)
     assert all(torch.equal(a, b) for a, b in zip(before, trainer.net.parameters()))
-    with pytest.warns(UserWarning), pytest.raises(main.NonFiniteLossError, match="3 non-finite"):
+    with pytest.warns(UserWarning), pytest.raises(NonFiniteLossError, match="3 non-finite"):
         trainer.optimise(nan_loss)
 
 
@@ -235,13 +240,13 @@ def _check_evaluation(run: Path, tmp_path: Path, capsys) -> None:
     assert {"gt", "dense", "top"} <= set(record["results"]["model"])
     assert (run / "eval_select.md").read_text().count("|") > 20
 
-    net, _ = main.load_model(run / "best.pth", torch.device("cpu"))
+    net, _ = wiring.load_model(run / "best.pth", torch.device("cpu"))
     args = options.parse_args(["--data-folder", str(json.loads((run / "args.json").read_text())["data_folder"])])
-    dataset = main.build_dataset(args, "select", net.modality, args.data_folder)
+    dataset = wiring.build_dataset(args, "select", net.modality, args.data_folder)
     for record_ in dataset.samples:
         png = pred_dir / Path(record_.rgb_path).name  # KITTI: named like the input image
         index = dataset.samples.index(record_)
-        pred = main.predict_batch(net, default_collate([dataset[index]]), torch.device("cpu"))[0, 0].numpy()
+        pred = wiring.predict_batch(net, default_collate([dataset[index]]), torch.device("cpu"))[0, 0].numpy()
         assert np.abs(read_depth_png(png) - pred).max() <= 1 / 256
     assert len(list(pred_dir.glob("*.png"))) == len(dataset)
     gt_metrics = record["results"]["model"]["gt"]
@@ -284,9 +289,9 @@ def _check_predict(run: Path, root: Path, tmp_path: Path) -> None:
     assert main.main(["--predict", str(run / "best.pth"), "--rgb", str(selection / "image" / f"{stem}.png"),
                       "--sparse", str(sparse), "--intrinsics", str(selection / "intrinsics" / f"{stem}.txt"),
                       "--out", str(single), "--ply-max-depth", "20", "--cpu"]) == 0
-    net, _ = main.load_model(run / "best.pth", torch.device("cpu"))
+    net, _ = wiring.load_model(run / "best.pth", torch.device("cpu"))
     from dataloaders.depth_io import read_rgb
-    depth = main.predict_sample(net, read_rgb(selection / "image" / f"{stem}.png"), read_depth_png(sparse),
+    depth = predict.predict_sample(net, read_rgb(selection / "image" / f"{stem}.png"), read_depth_png(sparse),
                                 torch.device("cpu"))
     points, used = helper.backproject(depth, K, max_depth=20)
     assert helper.read_ply_vertex_count(single / f"{stem}.ply") == int(((depth > 0) & (depth <= 20)).sum())
@@ -316,7 +321,7 @@ def test_evaluation_matches_hand_computed_metrics():
     gt1[0, 0, 1:] = 2.0
     dense = torch.full((2, 1, 4, 5), 3.0)
     batch = {"d": torch.ones(2, 1, 4, 5), "gt": torch.cat([gt0, gt1]), "gt_dense": dense, "name": ["a", "b"]}
-    results = main.evaluate_loader(ConstantNet(2.0), [batch], torch.device("cpu"))["model"]
+    results = evaluate.evaluate_loader(ConstantNet(2.0), [batch], torch.device("cpu"))["model"]
     rmse0 = math.sqrt((1.0 ** 2 + 2.0 ** 2) / 2) * 1000
     irmse0 = math.sqrt((500.0 ** 2 + 250.0 ** 2) / 2)  # 1/gt - 1/pred in 1/km: 500, -250
     gt = results["gt"]
@@ -333,7 +338,7 @@ def test_top_region_mask_is_above_the_first_gt_row():
     gt = torch.zeros(3, 1, 5, 2)
     gt[0, 0, 3, 1] = 7.0
     gt[1, 0, 0, 0] = 7.0  # GT in the first row: no top region
-    mask = main.top_region_mask(gt)  # image 2 has no GT at all: no top region either
+    mask = evaluate.top_region_mask(gt)  # image 2 has no GT at all: no top region either
     assert mask.shape == gt.shape
     assert mask[0, 0, :, 0].tolist() == [True, True, True, False, False]
     assert not mask[1].any() and not mask[2].any()
@@ -347,7 +352,7 @@ def test_save_pred_png_round_trip(tmp_path):
         def forward(self, b):
             return prediction.clone()
 
-    main.evaluate_loader(Fixed(0), [batch], torch.device("cpu"), save_pred=tmp_path, with_metrics=False)
+    evaluate.evaluate_loader(Fixed(0), [batch], torch.device("cpu"), save_pred=tmp_path, with_metrics=False)
     saved = read_depth_png(tmp_path / "drive/image_02/0000000005.png")
     assert np.abs(saved - prediction[0, 0].numpy()).max() <= 1 / 512 + 1e-6
 
@@ -371,7 +376,7 @@ def test_not_a_checkpoint_is_refused(tmp_path, capsys):
 
 
 def test_predict_rejects_mismatched_inputs(tmp_path, capsys):
-    net = main.DepthCompletionNet("rgbd", 18, width=16)
+    net = DepthCompletionNet("rgbd", 18, width=16)
     ckpt = tmp_path / "net.pth"
     helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
     write_rgb(tmp_path / "a.png", np.zeros((8, 12, 3), np.uint8))
@@ -386,10 +391,10 @@ def test_predict_rejects_mismatched_inputs(tmp_path, capsys):
 
 
 def test_predict_pads_odd_sizes(tmp_path):
-    net = main.DepthCompletionNet("d", 18, width=8)
+    net = DepthCompletionNet("d", 18, width=8)
     sparse = np.zeros((37, 53), np.float32)
     sparse[::5, ::7] = 10.0
-    depth = main.predict_sample(net.eval(), None, sparse, torch.device("cpu"))
+    depth = predict.predict_sample(net.eval(), None, sparse, torch.device("cpu"))
     assert depth.shape == (37, 53) and depth.min() >= 0.9 - 1e-6
 
 
@@ -398,10 +403,10 @@ def test_predict_intrinsics_sources(tmp_path):
     P = np.array([[700.0, 0, 600.5, 45.0], [0, 700.0, 170.2, 0], [0, 0, 1, 0]])
     calib = tmp_path / "calib_cam_to_cam.txt"
     write_cam_to_cam(calib, {0: P, 2: P}, (375, 1242))
-    assert np.allclose(main.read_predict_intrinsics(calib, "any", "image_02"), P[:, :3])
+    assert np.allclose(predict.read_predict_intrinsics(calib, "any", "image_02"), P[:, :3])
     folder = tmp_path / "intrinsics"
     folder.mkdir()
     (folder / "frame7.txt").write_text("5 0 3 0 6 2 0 0 1\n")
-    assert main.read_predict_intrinsics(folder, "frame7", "image_02")[1, 1] == 6
-    with pytest.raises(main.InputError, match="frame8.txt"):
-        main.read_predict_intrinsics(folder, "frame8", "image_02")
+    assert predict.read_predict_intrinsics(folder, "frame7", "image_02")[1, 1] == 6
+    with pytest.raises(wiring.InputError, match="frame8.txt"):
+        predict.read_predict_intrinsics(folder, "frame8", "image_02")

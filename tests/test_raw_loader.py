@@ -48,7 +48,7 @@ def plain(**overrides):
 @pytest.fixture(scope="module")
 def synthetic_root(tmp_path_factory):
     """2 drives x 14 frames at 64 x 224 with raw velodyne .bin scans (image_02 only)."""
-    from dataloaders.synthetic_kitti import SyntheticConfig, generate_dataset
+    from synthetic import SyntheticConfig, generate_dataset
     root = tmp_path_factory.mktemp("synthetic") / "kitti"
     generate_dataset(root, SyntheticConfig(n_drives=2, n_frames=N_FRAMES, height=HW[0], width=HW[1], workers=1,
                                            velodyne_bin=True))
@@ -290,7 +290,7 @@ def test_dense_training_on_a_gt_free_layout_is_refused(raw_root, cache):
 # ----------------------------------------------------------------------------------------------
 def test_pnp_poses_are_valid_for_most_pairs_and_match_the_true_motion(raw_root, synthetic_root, images, cache):
     from dataloaders.pose_estimator import pose_errors, relative_pose_from_absolute
-    from dataloaders.synthetic_kitti import read_poses
+    from synthetic import read_poses
     ds = KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache, with_near=True, near_window=1),
                         pose_estimator=PoseEstimator(method="sift", min_inliers=12))
     n_valid = 0
@@ -641,12 +641,12 @@ def link_tree(pairs):
 
 
 def test_real_raw_scans_load_project_and_train(tmp_path):
-    """Udacity's 3 raw KITTI frames + scans (2011_09_26 calibration from packnet_kitti_tiny) as a raw drive;
-    trained at a 128 x 384 bottom crop to stay fast."""
+    """The first 3 of Udacity's raw KITTI frames + scans (2011_09_26 calibration from packnet_kitti_tiny) as a
+    raw drive; trained at a 128 x 384 bottom crop to stay fast."""
     scans, calib = realdata("udacity_sfnd_kitti") / "2011_09_26", realdata("packnet_kitti_tiny") / "2011_09_26"
     drive = tmp_path / "raw" / "2011_09_26" / "2011_09_26_drive_udacity_sync"
     link_tree([(f, drive / sub / f.name) for sub in ("image_02/data", "velodyne_points/data")
-               for f in sorted((scans / sub).iterdir())])
+               for f in sorted((scans / sub).iterdir())[:3]])
     link_tree([(calib / name, drive.parent / name) for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt")])
     config = SequenceConfig(with_near=True, near_window=1, crop_hw=(128, 384), projection_cache_dir=str(tmp_path / "c"),
                             pose_cache_dir=str(tmp_path / "poses"))

@@ -17,6 +17,7 @@ import torch
 
 import helper
 import main
+import wiring
 import options
 from tests.conftest import realdata
 
@@ -27,7 +28,7 @@ DRIVE = "2011_09_26_drive_0001_sync"
 @pytest.fixture(scope="session")
 def raw_root(tmp_path_factory) -> Path:
     """Synthetic set with velodyne_points/*.bin; its ``kitti_raw/`` is a KITTI raw tree."""
-    from dataloaders.synthetic_kitti import SyntheticConfig, ensure_synthetic_dataset
+    from synthetic import SyntheticConfig, ensure_synthetic_dataset
     return ensure_synthetic_dataset(tmp_path_factory.getbasetemp() / "s2d_raw_cache", SyntheticConfig(**MINI_RAW))
 
 
@@ -126,8 +127,8 @@ def test_generic_folder_trains_and_validates_on_heldout_points(raw_root, tmp_pat
 
 # ============================================================================ real KITTI raw frames
 
-def real_raw_tree(tmp_path: Path) -> Path:
-    """A raw tree of the 3 Udacity frames (date folder 2011_09_26, unnamed drive) with symlinks."""
+def real_raw_tree(tmp_path: Path, n_frames: int = 3) -> Path:
+    """A raw tree of the first ``n_frames`` Udacity frames (date folder 2011_09_26, unnamed drive) with symlinks."""
     frames = realdata("udacity_sfnd_kitti") / "2011_09_26"
     calib = realdata("packnet_kitti_tiny") / "2011_09_26"
     date_dir = tmp_path / "raw" / "2011_09_26"
@@ -136,7 +137,9 @@ def real_raw_tree(tmp_path: Path) -> Path:
     for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
         (date_dir / name).symlink_to(calib / name)
     for name in ("image_02", "velodyne_points"):
-        (drive_dir / name).symlink_to(frames / name, target_is_directory=True)
+        (drive_dir / name / "data").mkdir(parents=True)
+        for path in sorted((frames / name / "data").iterdir())[:n_frames]:
+            (drive_dir / name / "data" / path.name).symlink_to(path)
     return tmp_path / "raw"
 
 
@@ -214,5 +217,5 @@ def test_loss_presets():
     # an explicit switch is added to the preset; an explicit --smooth wins over it
     mixed = options.parse_args(["--loss-preset", "ours", "--sparse-outlier-removal", "--smooth", "second"])
     assert mixed.sparse_outlier_removal and mixed.smooth == "second"
-    criterion = main.build_criterion(ours)
+    criterion = wiring.build_criterion(ours)
     assert criterion.photometric.use_ssim == ours.photo_ssim and criterion.smooth_kind == ours.smooth

@@ -30,7 +30,7 @@ FULL_CROP = (40, 128)
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
-    from dataloaders.synthetic_kitti import SyntheticConfig, ensure_synthetic_dataset
+    from synthetic import SyntheticConfig, ensure_synthetic_dataset
     return ensure_synthetic_dataset(tmp_path_factory.getbasetemp() / "s2d_synthetic_cache",
                                     SyntheticConfig(**TINY_SYNTHETIC))
 
@@ -146,7 +146,7 @@ def test_pose_cache_keys_of_sparsified_runs_carry_the_level(tiny_root, tmp_path)
 # ============================================================================ beams from elevation angles
 
 def test_elevation_assignment_recovers_the_synthetic_beam_index(tiny_root):
-    from dataloaders.synthetic_kitti import SyntheticConfig
+    from synthetic import SyntheticConfig
     lidar = SyntheticConfig(**TINY_SYNTHETIC).resolved_lidar()
     nominal = np.linspace(lidar.elev_max_deg, lidar.elev_min_deg, lidar.n_beams)
     dataset = KittiDepth(tiny_root, "val", tiny_config(with_beam=True, cameras=("image_02",)))
@@ -259,9 +259,9 @@ def test_baselines_are_scored_on_the_sparsified_validation_frames(tiny_root):
 # ============================================================================ the scripts
 
 def test_every_ablation_row_is_a_valid_main_py_configuration_that_changes_one_switch():
-    import main
     import options
     import reproduce_ablation as ablation
+    import wiring
     from model import DepthCompletionNet
     # switch columns (COLUMNS index) left filled in each row; with an image the width also sets the split
     expected = {"loss_l1": {1}, "resnet34": {2}, "no_skip": {3}, "width_half": {4}, "width_quarter": {4},
@@ -274,7 +274,7 @@ def test_every_ablation_row_is_a_valid_main_py_configuration_that_changes_one_sw
         blanked = xu.blank_repeats(cells, columns=range(1, len(ablation.COLUMNS)))
         for (name, setting), row in zip(rows[1:], blanked[1:]):
             args = options.parse_args(["-m", "dense", *ablation.setting_args(setting)])
-            net = DepthCompletionNet(**main.model_kwargs(args))
+            net = DepthCompletionNet(**wiring.model_kwargs(args))
             assert net.modality == setting["input"]
             filled = {i for i, cell in enumerate(row) if cell and i >= 1}
             want = expected[name] | ({8} if modality == "gd" and name.startswith("width") else set())

@@ -1,0 +1,208 @@
+"""Evaluation: devkit metrics of a network (and the nearest-neighbour baseline) over a loader, per
+region (semi-dense GT, dense GT over the full frame, the top region without LiDAR), their tables,
+the saved predictions' file names, and the ``--evaluate`` job.
+"""
+from __future__ import annotations
+
+from argparse import Namespace
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import torch
+
+import helper
+import options
+from metrics import METRIC_KEYS, MetricAccumulator, format_metrics_table
+from wiring import (InputError, amp_settings, build_dataset, load_model, make_loader, predict_batch,
+                    resolve_data_folder)
+
+# ============================================================================ evaluation core
+
+def top_region_mask(gt: torch.Tensor) -> torch.Tensor:
+    """Rows above the topmost row with any semi-dense GT, per image (the region without LiDAR/GT).
+
+    Args:
+        gt: N x 1 x H x W semi-dense GT, metres (0 = none).
+    Returns:
+        N x 1 x H x W bool; all False for an image without GT.
+    """
+    n_batch, _, height, width = gt.shape
+    has_row = (gt > 0).any(dim=3)[:, 0]  # N x H
+    rows = torch.arange(height, device=gt.device).expand(n_batch, height)
+    first = torch.where(has_row, rows, height).min(dim=1).values  # N
+    first = torch.where(has_row.any(dim=1), first, 0)
+    mask = rows < first[:, None]  # N x H
+    return mask[:, None, :, None].expand(n_batch, 1, height, width)
+
+
+class EvaluationAccumulator:
+    """Devkit metrics (mean of per-image values) of one predictor, against the semi-dense GT and,
+    on the synthetic set, against the dense GT over the full frame and over the top region."""
+
+    def __init__(self):
+        self.parts = defaultdict(MetricAccumulator)
+
+    def add(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> None:
+        """pred: N x 1 x H x W metres; batch: with "gt" and optionally "gt_dense" (N x 1 x H x W)."""
+        pred = pred.detach().float().cpu()
+        gt = batch["gt"].cpu() if "gt" in batch else None
+        if gt is not None:
+            self.parts["gt"].add(pred, gt)
+        if "gt_dense" in batch:
+            dense = batch["gt_dense"].cpu()
+            self.parts["dense"].add(pred, dense)
+            if gt is not None:
+                self.parts["top"].add(pred, dense, top_region_mask(gt))
+
+    def means(self) -> dict[str, dict]:
+        return {name: acc.mean() for name, acc in self.parts.items()}
+
+
+REGION_TITLES = {"gt": "semi-dense GT", "dense": "dense GT, full frame", "top": "dense GT, top region"}
+
+
+def gt_title(gt_kind: str | None, holdout_fraction: float | None = None) -> str:
+    """Table label of the "gt" region for a dataset's ``gt_kind`` (held-out LiDAR says which share)."""
+    if gt_kind == "heldout_lidar":
+        share = "" if holdout_fraction is None else f" ({100 * holdout_fraction:g} %)"
+        return f"held-out LiDAR{share}"
+    return REGION_TITLES["gt"]
+
+
+
+def nearest_baseline(batch: Mapping[str, Any]) -> torch.Tensor:
+    """Nearest-neighbour fill of the input LiDAR: N x 1 x H x W metres (CPU)."""
+    from baselines.nearest import nearest_fill
+    d = batch["d"].cpu().numpy()
+    return torch.from_numpy(np.stack([nearest_fill(x[0])[None] for x in d]))
+
+
+def prediction_file_names(dataset) -> dict[str, str]:
+    """Sample name -> output PNG path relative to the prediction folder.
+
+    depth_selection splits (val_selection_cropped, test_depth_completion_anonymous): the name of the
+    input *image* file (KITTI's convention; for the test split image and velodyne_raw names agree).
+    train/val splits: ``<drive>/<camera>/<frame>.png``.
+    """
+    names = {}
+    for record in dataset.samples:
+        if dataset.split in ("select", "test_completion"):
+            names[record.name] = Path(record.rgb_path).name
+        else:
+            names[record.name] = f"{record.name}.png"
+    return names
+
+
+def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device, *, amp_dtype=None,
+                    channels_last: bool = False, baselines: bool = False, save_pred: Path | None = None,
+                    file_names: Mapping[str, str] | None = None, with_metrics: bool = True,
+                    progress: bool = False) -> dict[str, dict]:
+    """Run ``net`` (eval mode) over ``loader``; optionally save the predictions as uint16 PNGs.
+
+    Returns:
+        {"model": {region: metrics}, "nearest": {...} (with ``baselines``)}; regions as REGION_TITLES.
+    """
+    from dataloaders.depth_io import write_depth_png
+    from tqdm import tqdm
+    predictors = {"model": EvaluationAccumulator()}
+    if baselines:
+        predictors["nearest"] = EvaluationAccumulator()
+    net.eval()
+    for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
+        pred = predict_batch(net, batch, device, amp_dtype, channels_last)
+        if with_metrics:
+            predictors["model"].add(pred, batch)
+            if baselines:
+                predictors["nearest"].add(nearest_baseline(batch), batch)
+        if save_pred is not None:
+            for name, depth in zip(batch["name"], pred.cpu().numpy()):
+                write_depth_png(save_pred / (file_names or {}).get(name, f"{name}.png"), depth[0])
+    return {name: acc.means() for name, acc in predictors.items()}
+
+
+def results_table(results: Mapping[str, Mapping[str, dict]], markdown: bool = False,
+                  titles: Mapping[str, str] | None = None) -> str:
+    """Metrics table, one row per (predictor, region); ``titles`` overrides REGION_TITLES entries."""
+    titles = {**REGION_TITLES, **(titles or {})}
+    rows = [(f"{predictor} ({titles[region]})", metrics)
+            for predictor, regions in results.items() for region, metrics in regions.items()
+            if metrics.get("n_images")]
+    if not rows:
+        return "(no image with ground truth)"
+    return format_metrics_table(rows, keys=list(METRIC_KEYS) + ["n_images"], markdown=markdown)
+
+
+def flatten_results(regions: Mapping[str, dict]) -> dict[str, Any]:
+    """{"gt": {...}, "dense": {...}} -> {"rmse": .., "dense_rmse": .., "top_rmse": ..} (CSV row)."""
+    row = {}
+    for region, metrics in regions.items():
+        prefix = "" if region == "gt" else f"{region}_"
+        row.update({prefix + key: metrics.get(key) for key in METRIC_KEYS + ("n_images",)})
+    return row
+
+
+# ============================================================================ --evaluate
+
+def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
+    """Metrics of a checkpoint on --val (table + JSON + markdown), or a --test submission folder."""
+    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    net, state = load_model(args.evaluate, device)
+    try:
+        args = _inherit_data_options(args, state.get("args", {}), options.explicit_options(argv))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    data_folder = resolve_data_folder(args)
+    split = "test_completion" if args.test else ("select" if args.val == "select" else "val")
+    dataset = build_dataset(args, split, net.modality, data_folder)
+    loader = make_loader(dataset, args.batch_size, args, device)
+    amp_dtype, _ = amp_settings(args.amp, device)
+    out_dir = Path(args.eval_out) if args.eval_out else Path(args.evaluate).resolve().parent
+    save_pred = args.save_pred
+    if args.test and save_pred is None:
+        save_pred = out_dir / "test_submission"
+    print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples)", flush=True)
+    results = evaluate_loader(net, loader, device, amp_dtype=amp_dtype, channels_last=args.channels_last,
+                              baselines=args.baselines and not args.test, save_pred=save_pred,
+                              file_names=prediction_file_names(dataset), with_metrics=not args.test,
+                              progress=not args.no_progress)
+    if args.test:
+        print(f"KITTI submission ({len(dataset)} uint16 PNGs): {save_pred}")
+        return 0
+    titles = {"gt": gt_title(dataset.gt_kind, getattr(dataset.config, "holdout_fraction", None))}
+    print(results_table(results, titles=titles))
+    record = {"checkpoint": str(args.evaluate), "split": split, "data_folder": str(data_folder),
+              "data_layout": args.data_layout, "gt_kind": dataset.gt_kind, "n_samples": len(dataset),
+              "results": results}
+    helper.write_json(out_dir / f"eval_{split}.json", record)
+    helper.atomic_write_text(out_dir / f"eval_{split}.md", f"# {args.evaluate} on {split}\n\n"
+                             f"{results_table(results, markdown=True, titles=titles)}\n")
+    print(f"metrics written to {out_dir / f'eval_{split}.json'} and .md")
+    if save_pred is not None:
+        print(f"predictions: {save_pred}")
+    return 0
+
+
+DATA_PATH_OPTIONS = ("data_folder", "raw_folder", "cache_dir", "projection_cache")
+DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation")
+
+
+def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: set[str]) -> Namespace:
+    """Evaluate on the checkpoint's data (folder, layout, drives, val / held-out shares) unless told otherwise.
+
+    Raises ValueError (naming the option) when the result is inconsistent, e.g. --val select on raw drives.
+    """
+    merged = Namespace(**vars(args))
+    for name in DATA_PATH_OPTIONS:
+        if name not in explicit and saved.get(name) is not None:
+            setattr(merged, name, Path(saved[name]))
+    for name in DATA_VALUE_OPTIONS:
+        if name not in explicit and name in saved:
+            setattr(merged, name, saved[name])
+    if "val" not in explicit:
+        merged.val = options.default_val(merged.data_layout)
+    options.check_layout(merged)
+    return merged
+
+

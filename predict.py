@@ -1,0 +1,123 @@
+"""Prediction on one's own files (``--predict``): pairing images with sparse depth by file name, the
+intrinsics, and the writers (uint16 depth PNG, colour PNG, coloured PLY point cloud).
+"""
+from __future__ import annotations
+
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import helper
+from model import DepthCompletionNet
+from wiring import InputError, load_model, predict_batch
+
+# ============================================================================ --predict
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+def list_files(path: Path | None, suffixes: tuple[str, ...], option: str) -> dict[str, Path]:
+    """stem -> file: ``path`` itself, or the files of the folder ``path`` with these suffixes."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if path.is_file():
+        return {path.stem: path}
+    if not path.is_dir():
+        raise InputError(f"{option} {path}: no such file or folder")
+    files = {p.stem: p for p in sorted(path.iterdir()) if p.suffix.lower() in suffixes and p.is_file()}
+    if not files:
+        raise InputError(f"{option} {path}: no {'/'.join(suffixes)} files in the folder")
+    return files
+
+
+def _kitti_partner_stem(stem: str) -> str:
+    """KITTI val_selection_cropped names: <drive>_velodyne_raw_<frame>_image_02 -> <drive>_image_<frame>_image_02."""
+    return stem.replace("_velodyne_raw_", "_image_")
+
+
+def pair_predict_inputs(args: Namespace, modality: str) -> list[tuple[str, Path | None, Path | None]]:
+    """(stem, rgb file or None, sparse file or None) per sample, paired by file stem."""
+    rgbs = list_files(args.rgb, IMAGE_SUFFIXES, "--rgb")
+    sparses = {_kitti_partner_stem(stem): path for stem, path in list_files(args.sparse, (".png",), "--sparse").items()}
+    needs_image, needs_depth = modality != "d", modality.endswith("d")
+    if needs_image and not rgbs:
+        raise InputError(f"the checkpoint's network takes input {modality!r}: give --rgb")
+    if needs_depth and not sparses:
+        raise InputError(f"the checkpoint's network takes input {modality!r}: give --sparse (uint16 PNG)")
+    if len(rgbs) == 1 and len(sparses) == 1:  # two single files pair whatever their names
+        return [(next(iter(rgbs)), next(iter(rgbs.values())), next(iter(sparses.values())))]
+    stems = sorted(rgbs) if rgbs else sorted(sparses)
+    pairs = []
+    for stem in stems:
+        if rgbs and sparses and stem not in sparses:
+            raise InputError(f"--rgb {rgbs[stem]} has no sparse depth with the same name in --sparse {args.sparse}")
+        pairs.append((stem, rgbs.get(stem), sparses.get(stem)))
+    return pairs
+
+
+def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.ndarray:
+    """3 x 3 K: a 9-number file, a folder of ``<stem>.txt``, or a KITTI calib_cam_to_cam.txt."""
+    from dataloaders.calibration import read_intrinsics
+    from dataloaders.depth_io import read_intrinsics_txt
+    if path is None:
+        raise InputError("--intrinsics is needed for the point cloud (a 9-number K file, a folder of "
+                         "<name>.txt, or a KITTI calib_cam_to_cam.txt)")
+    path = Path(path)
+    if path.is_dir():
+        path = path / f"{stem}.txt"
+    if not path.is_file():
+        raise InputError(f"--intrinsics: {path} not found")
+    if "P_rect_" in path.read_text():
+        return read_intrinsics(path, camera)
+    return read_intrinsics_txt(path)
+
+
+def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
+                   device: torch.device) -> np.ndarray:
+    """rgb: H x W x 3 uint8, sparse: H x W metres (either may be None if unused). Returns H x W metres."""
+    from dataloaders.transforms import rgb_to_grey
+    batch = {}
+    if rgb is not None:
+        batch["rgb"] = torch.from_numpy(rgb.transpose(2, 0, 1).astype(np.float32))[None]
+        batch["g"] = torch.from_numpy(np.asarray(rgb_to_grey(rgb), dtype=np.float32).reshape(1, *rgb.shape[:2]))[None]
+    if sparse is not None:
+        batch["d"] = torch.from_numpy(sparse.astype(np.float32))[None, None]
+    return predict_batch(net, batch, device).cpu().numpy()[0, 0]
+
+
+def run_predict(args: Namespace) -> int:
+    """Dense depth PNG, colourised PNG and coloured PLY point cloud per input."""
+    from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
+    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    net, _ = load_model(args.predict, device)
+    out = Path(args.out)
+    pairs = pair_predict_inputs(args, net.modality)
+    for stem, rgb_path, sparse_path in pairs:
+        rgb = read_rgb(rgb_path) if rgb_path is not None else None
+        sparse = read_depth_png(sparse_path) if sparse_path is not None else None
+        if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
+            raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
+                             f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
+        K = read_predict_intrinsics(args.intrinsics, stem, args.camera)
+        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device)
+        write_depth_png(out / f"{stem}_depth.png", depth)
+        max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
+        colour = helper.colorize_depth(depth, max_depth, args.colormap)
+        helper.save_image(out / f"{stem}_depth_color.png", colour)
+        points, used = helper.backproject(depth, K, args.ply_max_depth)
+        point_colours = (rgb if rgb is not None else colour)[used]
+        helper.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
+        print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png, {stem}.ply ({len(points)} points)")
+    return 0
+
+
+def _display_max_depth(depth: np.ndarray, sparse: np.ndarray | None) -> float:
+    """Top of the colour scale: the LiDAR's largest depth, else the prediction's 99th percentile."""
+    if sparse is not None and (sparse > 0).any():
+        return float(sparse.max())
+    return float(max(np.percentile(depth, 99), 1.0))
+
+

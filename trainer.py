@@ -1,0 +1,497 @@
+"""Training: the ``Trainer`` (data, network, optimiser, run folder, logs, checkpoints) and the
+training job (``--resume``, ``--final-eval``).
+
+Call chain: ``Trainer.train -> run_epoch -> process_batch -> compute_losses -> log_step``, then
+``end_epoch -> validate -> save_comparison`` and the checkpoints.
+
+Resuming (``--resume RUN/last.pth``) continues in the checkpoint's run folder with the
+checkpoint's options (options given on the command line override them). A run stopped by
+Ctrl-C (or SIGTERM) mid-epoch saves ``last.pth`` at the next step boundary; resuming it continues
+the *same* epoch with exactly the samples that epoch had not yet seen (the sampling order is a
+function of --seed and the epoch). The epoch's train.csv row then averages the resumed part only.
+A run killed outright (SIGKILL, power loss) resumes from its last ``last.pth`` (written at each
+epoch end, and every --save-every-steps steps); rows logged after that checkpoint are dropped
+from the CSV logs, so no epoch appears twice.
+"""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from argparse import Namespace
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import default_collate
+
+import helper
+import options
+from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
+from metrics import MetricAccumulator, is_better
+from model import DepthCompletionNet, count_parameters
+from wiring import (InputError, amp_settings, autocast, build_criterion, build_dataset, drop_input_points,
+                    make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder,
+                    seed_everything, to_device)
+
+# ============================================================================ training
+
+def scale_max_depth(depth: torch.Tensor) -> float:
+    """Top of a depth colour scale (metres): the data's maximum rounded up to 10 m (at least 10)."""
+    return float(max(10.0, math.ceil(float(depth.max()) / 10.0) * 10.0))
+
+
+def count_static_pairs(batch: Mapping[str, Any]) -> torch.Tensor:
+    """(static pairs, nearby-frame pairs) of a batch as a float64 2-vector; zeros without nearby frames.
+
+    ``pose_static`` / ``pose_static2``: N bool, True where the PnP translation was below
+    --static-translation (the car stood still; that pair gets no photometric loss).
+    """
+    counts = torch.zeros(2, dtype=torch.float64)
+    for key in ("pose_static", "pose_static2"):
+        if key in batch:
+            flags = torch.as_tensor(batch[key]).reshape(-1)
+            counts += torch.tensor([float(flags.sum()), float(flags.numel())], dtype=torch.float64)
+    return counts
+
+
+class RunningMeans:
+    """Means of named floats over the steps of an epoch."""
+
+    def __init__(self):
+        self.sums, self.counts = defaultdict(float), defaultdict(int)
+
+    def update(self, values: Mapping[str, float]) -> None:
+        for key, value in values.items():
+            if value is not None and math.isfinite(value):
+                self.sums[key] += value
+                self.counts[key] += 1
+
+    def means(self) -> dict[str, float]:
+        return {key: self.sums[key] / self.counts[key] for key in self.sums if self.counts[key]}
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+class Trainer:
+    """Builds data, network, optimiser and run folder from the options and trains.
+
+    Position in training: ``epoch`` (0-based, the epoch being / to be trained), ``batch_in_epoch``
+    (training steps of that epoch already done) and ``global_step`` (all steps so far).
+    """
+
+    def __init__(self, args: Namespace, ctx: helper.DistContext, resume_state: Mapping[str, Any] | None = None):
+        self.args, self.ctx, self.device = args, ctx, ctx.device
+        seed_everything(args.seed + ctx.rank)
+        self.data_folder = resolve_data_folder(args, ctx)
+        self.train_set = build_dataset(args, "train", args.input, self.data_folder)
+        self.val_set = (build_dataset(args, "select" if args.val == "select" else "val", args.input,
+                                      self.data_folder) if ctx.is_main else None)
+        self.net = self._build_network(resume_state)
+        self.model = self._wrap_network(self.net)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=args.lr_step, gamma=args.lr_gamma)
+        self.criterion = build_criterion(args)
+        self.amp_dtype, use_scaler = amp_settings(args.amp, self.device)
+        self.scaler = torch.amp.GradScaler(self.device.type) if use_scaler else None
+        self.epoch, self.batch_in_epoch, self.global_step = 0, 0, 0
+        self.best: dict[str, Any] | None = None
+        self.n_nonfinite = 0
+        self.stop: helper.GracefulInterrupt | None = None
+        self.stop_now = False  # stop agreed by every process (set at step boundaries)
+        self.vis_max_depth = args.vis_max_depth
+        if resume_state is not None:
+            self._restore(resume_state)
+        elif args.start_epoch:
+            self._set_epoch_position(args.start_epoch)
+        self.sampler = helper.ResumableSampler(self.train_set, ctx.world_size, ctx.rank, shuffle=True, seed=args.seed)
+        self.train_loader = make_loader(helper.EpochDataset(self.train_set), args.batch_size, args, self.device,
+                                        sampler=self.sampler)
+        self.n_batches_per_epoch = math.ceil(self.sampler.num_samples / args.batch_size)
+        self.val_loader = (make_loader(self.val_set, args.batch_size, args, self.device)
+                           if self.val_set is not None else None)
+        self.run_dir = self._prepare_run_dir(resume_state)
+        self.writer = helper.LazySummaryWriter(
+            self.run_dir / "tensorboard" if self.run_dir else None,
+            enabled=ctx.is_main and not args.no_tensorboard,
+            purge_step=self.global_step if resume_state is not None else None)
+        self.train_log = helper.CsvLog(self.run_dir / "train.csv") if self.run_dir else None
+        self.val_log = helper.CsvLog(self.run_dir / "val.csv") if self.run_dir else None
+        if resume_state is not None and ctx.is_main:
+            self.train_log.drop_epochs_from(self.epoch)
+            self.val_log.drop_epochs_from(self.epoch)
+        self._print_summary()
+
+    # ------------------------------------------------------------------ construction
+    def _build_network(self, resume_state: Mapping | None) -> torch.nn.Module:
+        if resume_state is not None:
+            net = DepthCompletionNet.from_config(resume_state["model_config"])
+            if net.modality != self.args.input:
+                raise InputError(f"--resume {self.args.resume}: the checkpoint's network takes input "
+                                 f"{net.modality!r}, not --input {self.args.input}")
+        else:
+            net = DepthCompletionNet(**model_kwargs(self.args, self.train_set))
+        if self.args.sync_bn and self.ctx.distributed:
+            if self.device.type != "cuda":
+                raise InputError("--sync-bn needs CUDA (PyTorch's SyncBatchNorm is GPU-only); omit it on CPUs")
+            net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+        net = net.to(self.device)
+        if self.args.channels_last:
+            net = net.to(memory_format=torch.channels_last)
+        return net
+
+    def _wrap_network(self, net: torch.nn.Module) -> torch.nn.Module:
+        model = net
+        if self.ctx.distributed:
+            device_ids = [self.device.index] if self.device.type == "cuda" else None
+            model = torch.nn.parallel.DistributedDataParallel(net, device_ids=device_ids)
+        if self.args.compile:
+            model = torch.compile(model)
+        return model
+
+    def _set_epoch_position(self, epoch: int, batch_in_epoch: int = 0) -> None:
+        self.epoch, self.batch_in_epoch = epoch, batch_in_epoch
+        with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()": intended here
+            warnings.simplefilter("ignore")
+            for _ in range(epoch - self.scheduler.last_epoch):
+                self.scheduler.step()
+
+    def _restore(self, state: Mapping[str, Any]) -> None:
+        """Network, optimiser, scheduler, scaler, RNG and position from a checkpoint."""
+        self.net.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.scaler is not None and state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
+        self.global_step = int(state["step"])
+        self.best = state.get("best")
+        self.vis_max_depth = self.vis_max_depth or state.get("vis_max_depth")
+        if self.args.start_epoch is not None:
+            self._set_epoch_position(self.args.start_epoch)
+        else:
+            self.epoch, self.batch_in_epoch = int(state["next_epoch"]), int(state["next_batch"])
+        if self.batch_in_epoch and int(state.get("world_size", 1)) != self.ctx.world_size:
+            warnings.warn("resuming mid-epoch with a different number of processes: restarting that epoch")
+            self.batch_in_epoch = 0
+        if self.ctx.world_size == 1:
+            helper.set_rng_state(state["rng"])
+        else:  # one saved state cannot serve every rank: derive fresh, distinct seeds
+            seed_everything(self.args.seed + self.ctx.rank + 1000003 * self.global_step)
+
+    def _prepare_run_dir(self, resume_state: Mapping | None) -> Path | None:
+        """The run folder (rank 0 only): the checkpoint's when resuming, else a new one with args.json."""
+        if not self.ctx.is_main:
+            return None
+        if resume_state is not None:
+            run_dir = Path(self.args.resume).resolve().parent
+            helper.remove_stale_temp_files(run_dir)
+        else:
+            name = self.args.run_name or helper.run_folder_name(self.args)
+            run_dir = helper.create_run_dir(self.args.result_dir, name)
+        helper.write_json(run_dir / "args.json", vars(self.args))
+        helper.write_json(run_dir / "config.json", {
+            "model": self.net_config(), "n_parameters": count_parameters(self.net),
+            "train_loader": self.train_set.config.to_dict(), "val_loader": self.val_set.config.to_dict(),
+            "data_folder": str(self.data_folder), "world_size": self.ctx.world_size})
+        return run_dir
+
+    def net_config(self) -> dict[str, Any]:
+        return self.net.to_config() if hasattr(self.net, "to_config") else {}
+
+    def _print_summary(self) -> None:
+        if not self.ctx.is_main:
+            return
+        a = self.args
+        print(f"run folder: {self.run_dir}\n"
+              f"data: {self.data_folder}, layout {a.data_layout} ({len(self.train_set)} train / "
+              f"{len(self.val_set)} val samples; val scored on {self.val_gt_title()})\n"
+              f"network: ResNet-{a.layers} {self.net.modality}, {count_parameters(self.net) / 1e6:.2f} M parameters; "
+              f"initial output {self.net.to_config()['init_depth']:.2f} m; "
+              f"device {self.device}, {self.ctx.world_size} process(es), batch {a.batch_size} per process\n"
+              f"training: mode {a.train_mode}, epochs {self.epoch}..{a.epochs - 1}, lr {a.lr:g}", flush=True)
+
+    # ------------------------------------------------------------------ loop
+    def train(self) -> int:
+        """Train to --epochs. Returns the exit code (0, or 130 when interrupted)."""
+        if self.epoch >= self.args.epochs and self.ctx.is_main:
+            print(f"nothing to do: already trained {self.epoch} of --epochs {self.args.epochs}")
+        with helper.GracefulInterrupt() as stop:
+            self.stop = stop
+            while self.epoch < self.args.epochs:
+                train_row = self.run_epoch()
+                if self.stop_now and self.batch_in_epoch < self.n_batches_per_epoch:
+                    self.save_last()
+                    return self._report_interrupt()
+                self.end_epoch(train_row)
+                if self.sync_stop():
+                    return self._report_interrupt()
+        self.writer.close()
+        return 0
+
+    def run_epoch(self) -> dict[str, Any]:
+        """One pass over the training set from ``batch_in_epoch`` on. Returns its train.csv row."""
+        from tqdm import tqdm
+        self.model.train()
+        self.sampler.set_epoch(self.epoch)
+        self.sampler.skip_first(self.batch_in_epoch * self.args.batch_size)
+        means, n_samples = RunningMeans(), 0
+        pair_counts = torch.zeros(2, dtype=torch.float64)  # static pairs, nearby-frame pairs
+        train_metrics = MetricAccumulator()
+        t_start = time.perf_counter()
+        bar = tqdm(self.train_loader, desc=f"epoch {self.epoch}", dynamic_ncols=True,
+                   disable=self.args.no_progress or not self.ctx.is_main)
+        t_ready = time.perf_counter()
+        for index, batch in enumerate(bar):
+            t_data = time.perf_counter() - t_ready
+            batch = to_device(batch, self.device, self.args.channels_last, non_blocking=self.args.pin_memory)
+            pred, total, parts = self.process_batch(batch)
+            stepped = self.optimise(total)
+            t_compute = time.perf_counter() - t_ready - t_data
+            self.batch_in_epoch += 1
+            self.global_step += 1
+            n_samples += len(batch["name"])
+            pair_counts += count_static_pairs(batch)
+            if stepped:
+                means.update({**parts, "time_data": t_data, "time_compute": t_compute})
+                if "gt" in batch:
+                    train_metrics.add(pred.detach().float(), batch["gt"])
+            self.log_step(bar, batch, pred, parts, t_data, t_compute, first=index == 0, pair_counts=pair_counts)
+            if self.args.save_every_steps and self.global_step % self.args.save_every_steps == 0:
+                self.save_last()
+            if self.stop_now:
+                break
+            t_ready = time.perf_counter()
+        bar.close()
+        elapsed = time.perf_counter() - t_start
+        row = {"epoch": self.epoch, "step": self.global_step, "lr": self.optimizer.param_groups[0]["lr"],
+               "n_steps": self.batch_in_epoch, **means.means(),
+               "samples_per_s": n_samples * self.ctx.world_size / max(elapsed, 1e-9), "time_epoch": elapsed}
+        if train_metrics.count:
+            row.update({key: value for key, value in train_metrics.mean().items() if key in ("rmse", "mae")})
+        if self.train_set.config.with_near:
+            n_static, n_pairs = self.reduce_counts(pair_counts)
+            row.update({"static_pairs": int(n_static), "n_pairs": int(n_pairs)})
+        return row
+
+    def reduce_counts(self, counts: torch.Tensor) -> list[float]:
+        """Sums of ``counts`` (float64 vector) over the processes."""
+        if self.ctx.distributed:
+            counts = counts.to(self.device)
+            dist.all_reduce(counts)
+        return counts.cpu().tolist()
+
+    def process_batch(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+        """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
+        inputs = batch
+        if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
+            inputs = drop_input_points(batch, self.args.drop_input_points)
+        with autocast(self.device, self.amp_dtype):
+            pred = self.model(model_inputs(inputs, self.net.modality))
+        pred = pred.float()
+        total, parts = self.compute_losses(pred, batch)
+        return pred, total, parts
+
+    def compute_losses(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Losses of the train mode in float32: (total scalar, {"depth", "photo", "smooth", "total"})."""
+        return self.criterion(pred, batch)
+
+    def optimise(self, total: torch.Tensor) -> bool:
+        """Backward + Adam step; a non-finite loss (on any process) skips the step. Returns True if stepped."""
+        finite = bool(torch.isfinite(total.detach()))
+        stop = bool(self.stop is not None and self.stop.requested)
+        if self.ctx.distributed:  # every process must skip together, and stop together
+            flags = torch.tensor([float(not finite), float(stop)], device=self.device)
+            dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+            finite, stop = flags[0].item() == 0, flags[1].item() > 0
+        self.stop_now = stop
+        self.optimizer.zero_grad(set_to_none=True)
+        if not finite:
+            self.n_nonfinite += 1
+            warnings.warn(f"non-finite loss at epoch {self.epoch} step {self.global_step}: step skipped "
+                          f"({self.n_nonfinite} in a row)")
+            if self.n_nonfinite >= self.args.max_nonfinite:
+                raise NonFiniteLossError(f"{self.n_nonfinite} non-finite losses in a row: stopping "
+                                         "(lower --lr, or try without --amp)")
+            return False
+        self.n_nonfinite = 0
+        if self.scaler is not None:
+            self.scaler.scale(total).backward()
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            total.backward()
+            self.optimizer.step()
+        return True
+
+    def log_step(self, bar, batch: Mapping[str, Any], pred: torch.Tensor, parts: Mapping[str, float],
+                 t_data: float, t_compute: float, first: bool, pair_counts: torch.Tensor | None = None) -> None:
+        """Progress bar and TensorBoard scalars every --print-freq steps; images at an epoch's first step.
+
+        ``pair_counts``: (static pairs, nearby-frame pairs) of this process so far in the epoch.
+        """
+        if not self.ctx.is_main:
+            return
+        if self.global_step % self.args.print_freq == 0 or first:
+            postfix = dict(loss=f"{parts['total']:.4g}", data=f"{t_data:.2f}s", compute=f"{t_compute:.2f}s")
+            if pair_counts is not None and pair_counts[1] > 0:
+                postfix["static"] = f"{int(pair_counts[0])}/{int(pair_counts[1])}"
+            bar.set_postfix(**postfix)
+            self.writer.scalars("train", {**parts, "lr": self.optimizer.param_groups[0]["lr"],
+                                          "time_data": t_data, "time_compute": t_compute}, self.global_step)
+        if first and self.writer.enabled:
+            self.log_train_images(batch, pred)
+
+    def log_train_images(self, batch: Mapping[str, Any], pred: torch.Tensor) -> None:
+        """TensorBoard: input, prediction, GT and (photometric modes) warped nearby image + error."""
+        max_depth = self.vis_max_depth or scale_max_depth(batch["gt"] if "gt" in batch else batch["d"])
+        cmap, step = self.args.colormap, self.global_step
+        self.writer.image("train/rgb", helper.image_to_uint8(batch["rgb"][0]), step)
+        self.writer.image("train/sparse", helper.colorize_depth(
+            helper.dilate_sparse(helper.depth_to_numpy(batch["d"][0])), max_depth, cmap), step)
+        self.writer.image("train/pred", helper.colorize_depth(helper.depth_to_numpy(pred[0]), max_depth, cmap), step)
+        if "gt" in batch:
+            self.writer.image("train/gt", helper.colorize_depth(helper.depth_to_numpy(batch["gt"][0]), max_depth, cmap), step)
+        if "rgb_near" in batch:
+            from inverse_warp import inverse_warp
+            with torch.no_grad():
+                warped, valid = inverse_warp(batch["rgb_near"][:1].float(), pred[:1].detach().float(),
+                                             batch["pose"][:1].float(), batch["K"][:1].float())
+            error = ((warped - batch["rgb"][:1].float()).abs().mean(1) * valid[:, 0]).cpu().numpy()[0]
+            self.writer.image("train/warped_near", helper.image_to_uint8(warped[0] * valid[0]), step)
+            self.writer.image("train/photometric_error", helper.colorize_error(error), step)
+
+    def end_epoch(self, train_row: dict[str, Any]) -> None:
+        """Validate (rank 0), log, save last/best, advance the epoch and the learning rate."""
+        val_row = None
+        if self.ctx.is_main:
+            self.train_log.append(train_row)
+            self.writer.scalars("epoch_train", train_row, self.epoch)
+            val_row = self.validate()
+        self.scheduler.step()
+        completed = self.epoch
+        self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+        if self.ctx.is_main:
+            self.val_log.append(val_row)
+            value = val_row.get(self.args.rank_metric)
+            improved = value is not None and is_better(self.args.rank_metric, value,
+                                                       None if self.best is None else self.best["value"])
+            if improved:
+                self.best = {"epoch": completed, "metric": self.args.rank_metric,
+                             "value": val_row[self.args.rank_metric]}
+            state = self.checkpoint_state(metrics=val_row)
+            if improved:  # best before last: a kill in between re-runs this epoch, rewriting both
+                helper.save_checkpoint(self.run_dir / "best.pth", state)
+                helper.write_best_txt(self.run_dir / "best.txt", self.args.rank_metric, val_row)
+            helper.save_checkpoint(self.run_dir / "last.pth", state)
+            static = (f"; static pairs {train_row['static_pairs']}/{train_row['n_pairs']}"
+                      if "n_pairs" in train_row else "")
+            print(f"epoch {completed}: val {self.args.rank_metric} = {value if value is None else f'{value:.4g}'}"
+                  f" ({self.val_gt_title()}){' (best)' if improved else ''}; train loss "
+                  f"{train_row.get('total', float('nan')):.4g}{static}", flush=True)
+        helper.barrier(self.ctx)
+
+    def validate(self) -> dict[str, Any]:
+        """Metrics on the validation set (rank 0), the comparison image, TensorBoard. Returns the val.csv row."""
+        t_start = time.perf_counter()
+        self.net.eval()
+        results = evaluate_loader(self.net, self.val_loader, self.device, amp_dtype=self.amp_dtype,
+                                  channels_last=self.args.channels_last, progress=not self.args.no_progress)
+        row = {"epoch": self.epoch, "step": self.global_step, "gt_kind": self.val_set.gt_kind,
+               **flatten_results(results["model"]), "time_val": time.perf_counter() - t_start}
+        self.writer.scalars("val", {k: v for k, v in row.items() if k not in ("epoch", "step")}, self.epoch)
+        self.save_comparison()
+        self.net.train()
+        return row
+
+    def val_gt_title(self) -> str:
+        """What the validation "gt" region is, e.g. "semi-dense GT" or "held-out LiDAR (10 %)"."""
+        return gt_title(self.val_set.gt_kind, getattr(self.val_set.config, "holdout_fraction", None))
+
+    def save_comparison(self) -> None:
+        """images/epoch_XXX.png: rgb | sparse | prediction | GT of fixed validation samples (net in eval mode)."""
+        n_vis = min(self.args.vis_samples, len(self.val_set))
+        if n_vis == 0:
+            return
+        batch = default_collate([self.val_set[i] for i in range(n_vis)])
+        pred = predict_batch(self.net, batch, self.device, self.amp_dtype, self.args.channels_last).cpu()
+        gt = batch.get("gt_dense", batch.get("gt"))
+        if self.vis_max_depth is None:  # fixed for the whole run, from the data
+            self.vis_max_depth = scale_max_depth(gt if gt is not None else batch["d"])
+        rows = [{"rgb": batch["rgb"][i], "d": batch["d"][i], "pred": pred[i],
+                 "gt": None if gt is None else gt[i]} for i in range(n_vis)]
+        grid = helper.comparison_grid(rows, self.vis_max_depth, self.args.colormap)
+        helper.save_image(self.run_dir / "images" / f"epoch_{self.epoch:03d}.png", grid)
+        self.writer.image("val/comparison", grid, self.epoch)
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_state(self, metrics: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Everything needed to resume at the current position; tensors and plain data only."""
+        return {
+            "model": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler is not None else None,
+            "next_epoch": self.epoch, "next_batch": self.batch_in_epoch, "step": self.global_step,
+            "rng": helper.get_rng_state(), "model_config": helper.to_jsonable(self.net_config()),
+            "args": helper.to_jsonable(vars(self.args)), "best": self.best,
+            "metrics": helper.to_jsonable(dict(metrics or {})), "world_size": self.ctx.world_size,
+            "vis_max_depth": self.vis_max_depth, "torch_version": str(torch.__version__),
+            "gt_kind": self.val_set.gt_kind if self.val_set is not None else None,
+        }
+
+    def save_last(self) -> None:
+        if self.ctx.is_main:
+            helper.save_checkpoint(self.run_dir / "last.pth", self.checkpoint_state())
+
+    def sync_stop(self) -> bool:
+        """Whether any process was asked to stop (all processes agree)."""
+        stop = bool(self.stop is not None and self.stop.requested)
+        if self.ctx.distributed:
+            flag = torch.tensor([float(stop)], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            stop = flag.item() > 0
+        self.stop_now = stop
+        return stop
+
+    def _report_interrupt(self) -> int:
+        """Tell how to continue; returns the exit code of an interrupted run (130, as for SIGINT)."""
+        self.writer.close()
+        if self.ctx.is_main:
+            print(f"stopped at epoch {self.epoch}, {self.batch_in_epoch} steps into it; checkpoint "
+                  f"{self.run_dir / 'last.pth'}; continue with\n"
+                  f"  python main.py --resume {self.run_dir / 'last.pth'}", flush=True)
+        return 130
+
+
+def run_training(args: Namespace, argv: list[str] | None) -> int:
+    resume_state = None
+    if args.resume:
+        try:
+            resume_state = helper.load_checkpoint(args.resume)
+        except (FileNotFoundError, ValueError) as exc:
+            raise InputError(f"--resume: {exc}") from None
+        args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
+    ctx = helper.init_distributed(args.cpu)
+    try:
+        trainer = Trainer(args, ctx, resume_state)
+        code = trainer.train()
+    finally:
+        helper.shutdown_distributed()
+    if code == 0 and args.final_eval and ctx.is_main:
+        code = run_final_evaluation(trainer.run_dir / "best.pth", args)
+    return code
+
+
+def run_final_evaluation(checkpoint: Path, train_args: Namespace) -> int:
+    """--final-eval: evaluate the run's best checkpoint, with the nearest-neighbour baseline."""
+    argv = ["--evaluate", str(checkpoint), "--baselines", "--no-progress"]
+    if train_args.max_val_samples:
+        argv += ["--max-val-samples", str(train_args.max_val_samples)]
+    if train_args.threads:
+        argv += ["--threads", str(train_args.threads)]
+    return run_evaluate(options.parse_args(argv), argv)
+
+

@@ -1,0 +1,256 @@
+"""Shared wiring of the jobs (training, evaluation, prediction): options -> datasets, loaders, network,
+losses, devices and autocast.
+
+Owns: ``InputError`` (a user's mistake, reported in one line by ``main.py``), seeding, AMP choice, the
+embedded synthetic set and the caches' locations, the loader configuration of each split, the
+network's constructor arguments (``--init-depth auto``), batches on the device and the eval-mode
+prediction of one batch. Imports only the library layers (model, criteria, dataloaders, helper).
+"""
+from __future__ import annotations
+
+import os
+from argparse import Namespace
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+import helper
+from model import DepthCompletionNet, required_keys
+
+IMAGE_KEYS = ("rgb", "g", "rgb_near")  # 4-D image tensors (channels-last candidates)
+
+
+class InputError(Exception):
+    """A problem with the user's input (file, option): reported as one line, no traceback."""
+
+
+# ============================================================================ setup helpers
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and Python ``random``."""
+    import random
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def amp_settings(choice: str | None, device: torch.device) -> tuple[torch.dtype | None, bool]:
+    """(autocast dtype or None, use a GradScaler) for --amp on ``device``."""
+    if choice is None:
+        return None, False
+    if device.type == "cpu":
+        if choice == "fp16":
+            raise InputError("--amp fp16 needs CUDA; on the CPU use --amp (bf16)")
+        return torch.bfloat16, False
+    if choice == "auto":
+        choice = "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    return (torch.bfloat16, False) if choice == "bf16" else (torch.float16, True)
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None):
+    """Autocast context for ``dtype`` (a disabled one when None)."""
+    return torch.autocast(device_type=device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+
+def resolve_data_folder(args: Namespace, ctx: helper.DistContext | None = None) -> Path:
+    """--data-folder, or the embedded synthetic KITTI set (generated once into --cache-dir; kitti layout only)."""
+    if args.data_folder is not None:
+        if not Path(args.data_folder).is_dir():
+            raise InputError(f"--data-folder {args.data_folder} is not a folder")
+        return Path(args.data_folder)
+    if args.data_layout != "kitti":
+        raise InputError(f"--data-layout {args.data_layout} needs --data-folder (the embedded synthetic set "
+                         "is in the kitti layout)")
+    from synthetic import ensure_synthetic_dataset
+    main_process = ctx is None or ctx.is_main
+    if main_process:
+        print(f"no --data-folder: using the embedded synthetic KITTI set in {args.cache_dir} "
+              "(generated on first use)", flush=True)
+        root = ensure_synthetic_dataset(args.cache_dir)
+    if ctx is not None:
+        helper.barrier(ctx)  # the other processes reuse what rank 0 generated
+    if not main_process:
+        root = ensure_synthetic_dataset(args.cache_dir)
+    return Path(root)
+
+
+def pose_cache_dir(args: Namespace, data_folder: Path) -> Path | None:
+    """Persistent PnP pose cache: --pose-cache, DATA/pose_cache if writable, else under --result-dir."""
+    if args.no_pose_cache:
+        return None
+    if args.pose_cache is not None:
+        return Path(args.pose_cache)
+    return _writable_cache_dir(data_folder, "pose_cache", Path(args.result_dir))
+
+
+def projection_cache_dir(args: Namespace, data_folder: Path) -> Path:
+    """Projected Velodyne scans (kitti_raw): --projection-cache, DATA/velodyne_projected if writable,
+    else under --result-dir."""
+    if args.projection_cache is not None:
+        return Path(args.projection_cache)
+    return _writable_cache_dir(data_folder, "velodyne_projected", Path(args.result_dir))
+
+
+def _writable_cache_dir(data_folder: Path, name: str, result_dir: Path) -> Path:
+    """DATA/name if the data folder is writable, else RESULT_DIR/name/<data folder path as one tag>."""
+    if os.access(data_folder, os.W_OK):
+        return data_folder / name
+    tag = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(data_folder.resolve()).strip("/"))
+    return result_dir / name / tag
+
+
+def loader_config(args: Namespace, split: str, modality: str, data_folder: Path):
+    """Loader options of ``split`` from the command line: a LoaderConfig (--data-layout kitti; splits
+    'train', 'val', 'select', 'test_completion') or a SequenceConfig (kitti_raw / folder; 'train', 'val',
+    whose ``gt`` is the held-out LiDAR points)."""
+    from dataloaders.kitti_loader import LoaderConfig
+    train = split == "train"
+    photo = train and args.train_mode.endswith("photo")
+    values = dict(modality=modality, raw_root=None if args.raw_folder is None else str(args.raw_folder),
+                  hflip=not args.no_hflip, jitter=args.jitter, with_near=photo, near_window=args.near_window,
+                  n_near=2 if args.photo_min_reproj else 1, static_translation_m=args.static_translation,
+                  pose_method=args.pose_method, seed=args.seed,
+                  pose_cache_dir=pose_cache_dir(args, data_folder) if photo else None,
+                  require_gt=(args.train_mode.startswith("dense") if train else split != "test_completion"),
+                  max_samples=args.max_train_samples if train else args.max_val_samples,
+                  sparsify=args.sparsify,
+                  crop_hw=tuple(args.crop) if args.crop and split != "test_completion" else None)
+    if args.cameras:
+        values["cameras"] = tuple(args.cameras)
+    if args.data_layout == "kitti":
+        return LoaderConfig(**values)
+    from dataloaders.raw_loader import SequenceConfig
+    if train and values["require_gt"]:
+        raise InputError(f"--train-mode {args.train_mode} needs semi-dense ground truth, which "
+                         f"--data-layout {args.data_layout} does not have: use sparse, photo or sparse+photo")
+    proj_dir = projection_cache_dir(args, data_folder) if args.data_layout == "kitti_raw" else None
+    return SequenceConfig(**values, drives=None if args.drives is None else tuple(args.drives),
+                          val_fraction=args.val_fraction, holdout_fraction=args.holdout_fraction,
+                          projection_cache_dir=None if proj_dir is None else str(proj_dir))
+
+
+def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path):
+    """The dataset of ``split`` in --data-layout under ``data_folder`` (dataloaders.factory)."""
+    from dataloaders.factory import LAYOUT_SPLITS, build_dataset as build_layout_dataset
+    if split not in LAYOUT_SPLITS[args.data_layout]:
+        raise InputError(f"split {split!r} exists only in --data-layout kitti; --data-layout {args.data_layout} "
+                         f"has {', '.join(LAYOUT_SPLITS[args.data_layout])}")
+    config = loader_config(args, split, modality, data_folder)
+    try:
+        return build_layout_dataset(args.data_layout, data_folder, split, config)
+    except (FileNotFoundError, PermissionError) as exc:
+        raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {exc}") from None
+
+
+def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:
+    """DepthCompletionNet constructor arguments from the options; ``--init-depth auto`` is resolved
+    from ``train_set`` (``auto_init_depth``), which it then needs."""
+    init_depth = getattr(args, "init_depth", 0.0)
+    if init_depth == "auto":
+        if train_set is None:
+            raise ValueError("--init-depth auto must be resolved from the training set (pass train_set)")
+        init_depth = auto_init_depth(train_set)
+    width, depth_fraction = args.width, 0.25
+    if args.split is not None:
+        n_depth, n_image = args.split
+        depth_fraction = n_depth / (n_depth + n_image)
+        width = width if width is not None else n_depth + n_image
+    return dict(modality=args.input, layers=args.layers, width=width, depth_fraction=depth_fraction,
+                skip=not args.no_skip, pairs=args.pairs, maxpool=args.maxpool, dropout=args.dropout,
+                activation=args.activation, min_depth=args.min_depth, init_depth=float(init_depth))
+
+
+def auto_init_depth(dataset, n_samples: int = 16) -> float:
+    """Median depth (metres) of the valid input LiDAR ("d", else "gt") of ``n_samples`` training
+    samples evenly spaced over ``dataset`` (deterministic, so every DDP process agrees)."""
+    n_total = len(dataset)
+    if n_total == 0:
+        raise InputError("--init-depth auto: the training set is empty")
+    n_used = min(n_samples, n_total)
+    indices = sorted({round(i * (n_total - 1) / max(1, n_used - 1)) for i in range(n_used)})
+    read_depth = getattr(dataset, "input_depth", None)  # FrameDataset: no nearby frames, no PnP
+    values = []
+    for index in indices:
+        if read_depth is not None:
+            depth = read_depth(index)
+        else:
+            sample = dataset[index]
+            depth = sample.get("d", sample.get("gt"))
+            if depth is None:
+                raise InputError("--init-depth auto needs sparse depth (input d) or ground truth in the samples")
+        depth = torch.as_tensor(depth)
+        values.append(depth[depth > 0].float())
+    valid = torch.cat(values)
+    if valid.numel() == 0:
+        raise InputError(f"--init-depth auto: no valid depth in training samples {indices}")
+    return float(valid.median())
+
+
+def build_criterion(args: Namespace):
+    from criteria import DepthCompletionLoss
+    extra = {} if args.photo_scales is None else {"photo_scales": tuple(args.photo_scales)}
+    return DepthCompletionLoss(args.train_mode, criterion=args.criterion, w_photo=args.w_photo,
+                               w_smooth=args.w_smooth, photo_ssim=args.photo_ssim,
+                               photo_min_reproj=args.photo_min_reproj, photo_automask=args.photo_automask,
+                               smooth=args.smooth, sparse_outlier_removal=args.sparse_outlier_removal, **extra)
+
+
+def to_device(batch: Mapping[str, Any], device: torch.device, channels_last: bool = False,
+              non_blocking: bool = False) -> dict[str, Any]:
+    """Tensors of ``batch`` on ``device`` (image tensors channels-last when asked); other values as is."""
+    out = {}
+    for key, value in batch.items():
+        if isinstance(value, torch.Tensor):
+            value = value.to(device, non_blocking=non_blocking)
+            if channels_last and value.dim() == 4 and key in IMAGE_KEYS + ("d",):
+                value = value.contiguous(memory_format=torch.channels_last)
+        out[key] = value
+    return out
+
+
+def model_inputs(batch: Mapping[str, Any], modality: str) -> dict[str, torch.Tensor]:
+    """Only the tensors the network reads (keeps DDP / compile away from names, poses, ...)."""
+    return {key: batch[key] for key in required_keys(modality)}
+
+
+def drop_input_points(batch: Mapping[str, Any], fraction: float) -> dict[str, Any]:
+    """A shallow copy of ``batch`` whose "d" (N x 1 x H x W metres) has each valid point zeroed with
+    probability ``fraction``; the caller keeps the original batch as the loss target."""
+    depth = batch["d"]
+    keep = torch.rand(depth.shape, device=depth.device) >= fraction
+    return {**batch, "d": torch.where(keep, depth, torch.zeros_like(depth))}
+
+
+def load_model(path: Path, device: torch.device) -> tuple[DepthCompletionNet, dict[str, Any]]:
+    """Network of a checkpoint (eval mode, on ``device``) and the checkpoint dict."""
+    try:
+        state = helper.load_checkpoint(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    if "model_config" not in state or "model" not in state:
+        raise InputError(f"checkpoint {path} holds no network (model_config / model missing)")
+    net = DepthCompletionNet.from_config(state["model_config"])
+    net.load_state_dict(state["model"])
+    return net.to(device).eval(), state
+
+
+def make_loader(dataset, batch_size: int, args: Namespace, device: torch.device, sampler=None,
+                shuffle: bool = False) -> DataLoader:
+    workers = args.workers
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=shuffle if sampler is None else False,
+                      num_workers=workers, pin_memory=args.pin_memory and device.type == "cuda",
+                      persistent_workers=args.persistent_workers and workers > 0,
+                      worker_init_fn=helper.worker_init if workers > 0 else None)
+
+
+
+def predict_batch(net: torch.nn.Module, batch: Mapping[str, Any], device: torch.device,
+                  amp_dtype: torch.dtype | None = None, channels_last: bool = False) -> torch.Tensor:
+    """Eval-mode prediction N x 1 x H x W metres (float32, on ``device``)."""
+    batch = to_device(batch, device, channels_last)
+    with torch.no_grad(), autocast(device, amp_dtype):
+        return net(model_inputs(batch, net.modality)).float()
+
