@@ -575,7 +575,7 @@ def export_generic_folder_from_synthetic(synthetic_root: str | os.PathLike, driv
     other frames are left out).
 
     Args:
-        synthetic_root: a dataset written by ``dataloaders.synthetic_kitti.generate_dataset``.
+        synthetic_root: a dataset written by ``synthetic.generate_dataset``.
         drive: its drive name, e.g. ``2011_09_26_drive_0001_sync``.
         out_dir: the folder to create (absent or empty).
         camera: 'image_02' or 'image_03' (the latter needs a stereo set).

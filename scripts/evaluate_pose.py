@@ -36,7 +36,7 @@ from dataloaders.oxts import (camera_poses_from_oxts, camera_poses_from_oxts_vel
                              oxts_packet_files)
 from dataloaders.pose_estimator import (METHODS, PoseEstimator, PoseResult, pose_errors,  # noqa: E402
                                         relative_pose_from_absolute, rotation_angle_deg)
-from dataloaders.synthetic_kitti import read_poses  # noqa: E402
+from synthetic import read_poses  # noqa: E402
 
 SYNTHETIC_CRITERIA = {"success_rate_min": 0.95, "median_rot_err_deg_max": 0.2,
                       "median_trans_err_rel_max": 0.03}

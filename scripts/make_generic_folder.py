@@ -22,7 +22,7 @@ from dataloaders.raw_loader import export_generic_folder_from_synthetic  # noqa:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--synthetic-root", type=Path, default=None,
-                        help="a synthetic set (dataloaders/synthetic_kitti.py); default: generate into --cache-dir")
+                        help="a synthetic set (synthetic/); default: generate into --cache-dir")
     parser.add_argument("--cache-dir", type=Path, default=Path("cache"),
                         help="where the default synthetic set is generated (default: ./cache)")
     parser.add_argument("--drive", default=None, help="drive to export (default: the set's first drive)")
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     root = args.synthetic_root
     try:
         if root is None:
-            from dataloaders.synthetic_kitti import ensure_synthetic_dataset
+            from synthetic import ensure_synthetic_dataset
             root = ensure_synthetic_dataset(args.cache_dir)
         drive = args.drive or first_drive(root)
         summary = export_generic_folder_from_synthetic(root, drive, args.out, camera=args.camera,

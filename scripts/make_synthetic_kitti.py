@@ -1,4 +1,4 @@
-"""Generate the procedural KITTI-layout dataset (dataloaders/synthetic_kitti.py).
+"""Generate the procedural KITTI-layout dataset (the synthetic/ package).
 
     python scripts/make_synthetic_kitti.py --out DIR [--drives 10 --frames 60 --seed 0 ...]
 
@@ -32,7 +32,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from dataloaders.synthetic_kitti import KITTI_HW, SyntheticConfig, generate_dataset
+    from synthetic import KITTI_HW, SyntheticConfig, generate_dataset
 
     args = parse_args(argv)
     height, width = KITTI_HW if args.kitti_size else (args.height, args.width)

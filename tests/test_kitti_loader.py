@@ -659,7 +659,7 @@ SYNTH_HW = (64, 224)  # the smallest size at which SIFT still finds enough featu
 
 @pytest.fixture(scope="module")
 def synthetic_root(tmp_path_factory):
-    from dataloaders.synthetic_kitti import SyntheticConfig, generate_dataset
+    from synthetic import SyntheticConfig, generate_dataset
     root = tmp_path_factory.mktemp("synthetic") / "kitti"
     generate_dataset(root, SyntheticConfig(n_drives=2, n_frames=14, height=SYNTH_HW[0], width=SYNTH_HW[1],
                                            workers=1))
@@ -682,7 +682,7 @@ def test_synthetic_set_loads_in_every_split(synthetic_root):
 
 
 def test_synthetic_pnp_pose_matches_the_true_motion_and_warps_photometrically(synthetic_root):
-    from dataloaders.synthetic_kitti import read_poses
+    from synthetic import read_poses
     from dataloaders.pose_estimator import pose_errors, relative_pose_from_absolute
     from inverse_warp import inverse_warp
     # a 64 x 224 image yields ~20-40 depth-carrying SIFT matches: fewer inliers than the default 30

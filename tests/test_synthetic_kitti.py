@@ -1,4 +1,4 @@
-"""Tests of the procedural KITTI-layout generator (dataloaders/synthetic_kitti.py)."""
+"""Tests of the procedural KITTI-layout generator (the synthetic/ package)."""
 import dataclasses
 import json
 import re
@@ -8,10 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from dataloaders import synthetic_kitti as sk
+import synthetic as sk
 from dataloaders.calibration import image_size, read_intrinsics, read_projection, read_rigid, velo_to_image
 from dataloaders.depth_io import read_depth_png, read_intrinsics_txt, read_rgb
 from inverse_warp import crop_intrinsics
+from synthetic import writer
+from synthetic.geometry import _rotate
+from synthetic.lidar import _lidar_pairs
+from synthetic.renderer import _camera_dirs, _cast, _grid_pairs, _pixel_boxes
 
 TINY = sk.SyntheticConfig(n_drives=2, n_frames=14, height=40, width=128, seed=0, stereo=True,
                           velodyne_bin=True, workers=2)
@@ -142,7 +146,7 @@ def test_different_seed_different_scene(tiny, tmp_path):
 def test_ensure_reuses_cached_dataset(tiny, cache, monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("dataset regenerated although cached")
-    monkeypatch.setattr(sk, "generate_dataset", fail)
+    monkeypatch.setattr(writer, "generate_dataset", fail)
     assert sk.ensure_synthetic_dataset(cache, TINY) == tiny
     assert sk.ensure_synthetic_dataset(cache, dataclasses.replace(TINY, workers=1)) == tiny
     with pytest.raises(AssertionError, match="regenerated"):
@@ -357,16 +361,16 @@ def test_culling_never_changes_hits():
     scene = sk.build_drive_scene([7, 0, 0], 12, 2, 120.0)
     prims, T = scene.state(4, 120.0), scene.poses[4]
     v, u = np.mgrid[0:hw[0], 0:hw[1]].astype(np.float64)
-    dirs = sk._rotate(sk._camera_dirs(K, u.ravel(), v.ravel()), T[:3, :3])
-    t_cull, hit_cull = sk._cast(T[:3, 3], dirs, prims, *sk._grid_pairs(sk._pixel_boxes(prims, T, K), hw))
-    t_all, hit_all = sk._cast(T[:3, 3], dirs, prims, *_every_pair(len(dirs), len(prims)))
+    dirs = _rotate(_camera_dirs(K, u.ravel(), v.ravel()), T[:3, :3])
+    t_cull, hit_cull = _cast(T[:3, 3], dirs, prims, *_grid_pairs(_pixel_boxes(prims, T, K), hw))
+    t_all, hit_all = _cast(T[:3, 3], dirs, prims, *_every_pair(len(dirs), len(prims)))
     np.testing.assert_array_equal(hit_cull, hit_all)
     assert np.count_nonzero(hit_all >= 0) > 0.3 * len(dirs)
     Tv = T @ sk.lidar_to_camera(lidar)
     for phase in (0.0, 0.37, 0.999):
-        dirs_w = sk._rotate(sk.lidar_directions(lidar, phase), Tv[:3, :3])
-        t_cull, _ = sk._cast(Tv[:3, 3], dirs_w, prims, *sk._lidar_pairs(prims, Tv[:3, 3], Tv[:3, :3], lidar, phase))
-        t_all, _ = sk._cast(Tv[:3, 3], dirs_w, prims, *_every_pair(len(dirs_w), len(prims)))
+        dirs_w = _rotate(sk.lidar_directions(lidar, phase), Tv[:3, :3])
+        t_cull, _ = _cast(Tv[:3, 3], dirs_w, prims, *_lidar_pairs(prims, Tv[:3, 3], Tv[:3, :3], lidar, phase))
+        t_all, _ = _cast(Tv[:3, 3], dirs_w, prims, *_every_pair(len(dirs_w), len(prims)))
         in_range = t_all <= lidar.max_range_m
         np.testing.assert_allclose(t_cull[in_range], t_all[in_range])
 
@@ -381,8 +385,8 @@ def test_surface_depth_matches_brute_force():
     rng = np.random.default_rng(0)
     u, v = rng.uniform(-0.5, hw[1] - 0.5, 4000), rng.uniform(-0.5, hw[0] - 0.5, 4000)
     fast = sk.surface_depth(view, u, v)
-    dirs = sk._rotate(sk._camera_dirs(K, u, v), T[:3, :3])
-    exact, _ = sk._cast(T[:3, 3], dirs, prims, *_every_pair(len(u), len(prims)))
+    dirs = _rotate(_camera_dirs(K, u, v), T[:3, :3])
+    exact, _ = _cast(T[:3, 3], dirs, prims, *_every_pair(len(u), len(prims)))
     same = np.isclose(fast, exact) | (np.isinf(fast) & np.isinf(exact))
     assert same.mean() > 0.995
     assert np.all(fast[~same] >= exact[~same])  # a missed thin object can only make it deeper

@@ -103,7 +103,11 @@ def test_real_scan_density_and_range():
 
 
 def test_cli_writes_velodyne_raw_pngs(tmp_path):
-    scans, calib = udacity_scans(), same_day_calib()
+    calib = same_day_calib()
+    scans = tmp_path / "scans"  # a folder of the first 3 real scans (the shared folder has 40)
+    scans.mkdir()
+    for path in sorted(udacity_scans().iterdir())[:3]:
+        (scans / path.name).symlink_to(path)
     out = tmp_path / "out"
     assert velodyne_to_depth.main(["--bin", str(scans), "--calib-dir", str(calib), "--out", str(out)]) == 0
     written = sorted(p.name for p in out.iterdir())
@@ -128,7 +132,7 @@ def test_cli_bad_bin_argument(tmp_path):
 
 def test_matches_synthetic_generator_velodyne_raw(tmp_path):
     """Projecting the generator's full-sweep .bin scans reproduces its velodyne_raw PNGs pixel for pixel."""
-    synthetic = pytest.importorskip("dataloaders.synthetic_kitti")
+    synthetic = pytest.importorskip("synthetic")
     root = tmp_path / "synthetic"
     synthetic.generate_dataset(root, synthetic.SyntheticConfig(n_drives=2, n_frames=12, height=64, width=208,
                                                                velodyne_bin=True, workers=1))
