@@ -12,11 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from benchmarks import network, peak, report
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = REPO_ROOT / "scripts" / "benchmark.py"
-sys.path.insert(0, str(REPO_ROOT / "scripts"))
-
-import benchmark  # noqa: E402
 
 TINY = ["--height", "32", "--width", "32", "--layers", "18", "--iters", "1", "--warmup", "0",
         "--gemm-size", "128", "--json"]
@@ -105,19 +104,19 @@ def test_unknown_lever_is_a_clear_error():
 
 
 def test_train_flops_include_the_backward_and_scale_with_batch():
-    forward = benchmark.count_flops("rgbd", 18, 1, 32, 64, train=False)
-    assert benchmark.count_flops("rgbd", 18, 2, 32, 64, train=False) == 2 * forward
-    assert benchmark.count_flops("rgbd", 18, 1, 32, 64, train=True) > 2.5 * forward
+    forward = network.count_flops("rgbd", 18, 1, 32, 64, train=False)
+    assert network.count_flops("rgbd", 18, 2, 32, 64, train=False) == 2 * forward
+    assert network.count_flops("rgbd", 18, 1, 32, 64, train=True) > 2.5 * forward
     # the first conv alone: 2 x (1 x 16 + 3 x 48) x 9 MACs per pixel
     assert forward > 2 * (16 + 3 * 48) * 9 * 32 * 64
 
 
 def test_make_batch_shapes_units_and_density():
-    batch = benchmark.make_batch("rgbd", 2, 64, 96, "cpu", seed=0, channels_last=True)
+    batch = network.make_batch("rgbd", 2, 64, 96, "cpu", seed=0, channels_last=True)
     assert batch["d"].shape == (2, 1, 64, 96) and batch["rgb"].shape == (2, 3, 64, 96)
     valid = batch["d"] > 0
     assert 0.02 < valid.float().mean() < 0.08
-    assert batch["d"][valid].min() >= 1.0 and batch["d"].max() <= benchmark.MAX_DEPTH_M
+    assert batch["d"][valid].min() >= 1.0 and batch["d"].max() <= network.MAX_DEPTH_M
     assert 0 <= batch["rgb"].min() and batch["rgb"].max() <= 255
     assert batch["rgb"].is_contiguous(memory_format=torch.channels_last)
 
@@ -128,7 +127,7 @@ def test_targets_compare_against_thresholds():
                                     "channels_last+amp_bf16": {"speedup": 3.5},
                                     "compile+channels_last+amp_bf16": {"speedup": 9.0}}},
                "data": {"loader": {"speedup_epoch2_vs_cold": 1.2, "speedup_warm_replay_vs_cold": 6.0}}}
-    rows = {t["target"]: t for t in benchmark.evaluate_targets(results, (352, 1216))}
+    rows = {t["target"]: t for t in report.evaluate_targets(results, (352, 1216))}
     assert rows["fp32_forward_peak_fraction"]["met"] and not rows["fp32_train_peak_fraction"]["met"]
     amp = rows["amp_forward_speedup"]
     assert amp["value"] == 3.5 and amp["met"] and "channels_last+amp_bf16" in amp["detail"]  # eager only
@@ -137,10 +136,10 @@ def test_targets_compare_against_thresholds():
 
 
 def test_gemm_peak_is_a_positive_rate():
-    peak = benchmark.measure_gemm_peak(torch.float32, "cpu", size=64, n_repeat=2)
-    assert peak["n"] == 64 and peak["flops_per_s"] > 0 and peak["dtype"] == "float32"
+    measured = peak.measure_gemm_peak(torch.float32, "cpu", size=64, n_repeat=2)
+    assert measured["n"] == 64 and measured["flops_per_s"] > 0 and measured["dtype"] == "float32"
 
 
 @pytest.mark.parametrize("amp, device, expected", [(None, "cpu", "fp32"), ("bf16", "cpu", "bf16")])
 def test_peak_dtype_follows_the_compute_dtype(amp, device, expected):
-    assert benchmark.compute_dtype_key(amp, device) == expected
+    assert peak.compute_dtype_key(amp, device) == expected
