@@ -1,4 +1,4 @@
-"""Evaluation: devkit metrics of a network (and the nearest-neighbour baseline) over a loader, per
+"""Evaluation: devkit metrics of a network (and the classical baselines: nearest fill, IP-Basic) over a loader, per
 region (semi-dense GT, dense GT over the full frame, the top region without LiDAR), their tables,
 the saved predictions' file names, and the ``--evaluate`` job.
 """
@@ -9,7 +9,6 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-import numpy as np
 import torch
 
 import helper
@@ -72,11 +71,14 @@ def gt_title(gt_kind: str | None, holdout_fraction: float | None = None) -> str:
 
 
 
-def nearest_baseline(batch: Mapping[str, Any]) -> torch.Tensor:
-    """Nearest-neighbour fill of the input LiDAR: N x 1 x H x W metres (CPU)."""
-    from baselines.nearest import nearest_fill
-    d = batch["d"].cpu().numpy()
-    return torch.from_numpy(np.stack([nearest_fill(x[0])[None] for x in d]))
+BASELINES = ("nearest", "ip_basic")  # scaffold.py's fills, under their table names
+
+
+def baseline_fill(batch: Mapping[str, Any], name: str) -> torch.Tensor:
+    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds): N x 1 x H x W metres (CPU)."""
+    from scaffold import scaffold_fill
+    return scaffold_fill(batch["d"].cpu(), {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
+
 
 
 def prediction_file_names(dataset) -> dict[str, str]:
@@ -102,20 +104,22 @@ def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device
     """Run ``net`` (eval mode) over ``loader``; optionally save the predictions as uint16 PNGs.
 
     Returns:
-        {"model": {region: metrics}, "nearest": {...} (with ``baselines``)}; regions as REGION_TITLES.
+        {"model": {region: metrics}, "nearest": {...}, "ip_basic": {...} (with ``baselines``)}; regions as
+        REGION_TITLES.
     """
     from dataloaders.depth_io import write_depth_png
     from tqdm import tqdm
     predictors = {"model": EvaluationAccumulator()}
     if baselines:
-        predictors["nearest"] = EvaluationAccumulator()
+        predictors.update({name: EvaluationAccumulator() for name in BASELINES})
     net.eval()
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         pred = predict_batch(net, batch, device, amp_dtype, channels_last)
         if with_metrics:
             predictors["model"].add(pred, batch)
             if baselines:
-                predictors["nearest"].add(nearest_baseline(batch), batch)
+                for name in BASELINES:
+                    predictors[name].add(baseline_fill(batch, name), batch)
         if save_pred is not None:
             for name, depth in zip(batch["name"], pred.cpu().numpy()):
                 write_depth_png(save_pred / (file_names or {}).get(name, f"{name}.png"), depth[0])

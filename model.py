@@ -44,6 +44,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from scaffold import SCAFFOLDS, scaffold_fill
+
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
 BLOCKS_PER_STAGE = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
 MAX_PAIRS = 5
@@ -85,7 +87,7 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0,
-                 init_std: float = 1e-3, init_depth: float = 0.0) -> dict[str, Any]:
+                 init_std: float = 1e-3, init_depth: float = 0.0, scaffold: str = "none") -> dict[str, Any]:
     """Validate the constructor arguments and return them as a plain JSON-able dict.
 
     ``width`` = None is resolved here (32 for modality "d", else 64), so the dict is explicit.
@@ -115,11 +117,15 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
         raise ValueError(f"init_std must be a finite number > 0, got {init_std!r}")
     if not math.isfinite(float(init_depth)) or float(init_depth) < 0:
         raise ValueError(f"init_depth must be a finite number >= 0 (metres), got {init_depth!r}")
+    if scaffold not in SCAFFOLDS:
+        raise ValueError(f"scaffold must be one of {SCAFFOLDS}, got {scaffold!r}")
+    if scaffold != "none" and not _uses_depth(modality):
+        raise ValueError(f"scaffold {scaffold!r} fills the sparse depth: modality {modality!r} has none")
     return {"modality": modality, "layers": int(layers), "width": int(width),
             "depth_fraction": float(depth_fraction), "skip": bool(skip), "pairs": int(pairs),
             "maxpool": bool(maxpool), "dropout": float(dropout), "activation": activation,
             "min_depth": float(min_depth), "output_scale": float(output_scale),
-            "init_std": float(init_std), "init_depth": float(init_depth)}
+            "init_std": float(init_std), "init_depth": float(init_depth), "scaffold": scaffold}
 
 
 def _split_channels(width: int, depth_fraction: float) -> tuple[int, int]:
@@ -215,18 +221,24 @@ class DepthCompletionNet(nn.Module):
             untrained network predicts about this depth everywhere. 0 (the reference) starts at 0 m:
             Adam then moves the output by only about ``output_scale x lr`` metres per step, which
             costs a short run its first tens of steps just to reach the scene's depth range.
+        scaffold: "none" (the paper's network), "nearest" or "ipbasic" (beyond the paper;
+            ``scaffold.py``): the fill of the input LiDAR is a second channel of the depth branch and
+            the output is ``fill x exp(r)`` with the final conv ``r`` initialised to zero, so the
+            untrained network outputs the fill exactly; ``output_scale`` and ``init_depth`` are then
+            unused. Where the fill is empty (no LiDAR at all) the base is ``max(init_depth, min_depth)``.
     """
 
     def __init__(self, modality: str = "rgbd", layers: int = 34, width: int | None = None,
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0, init_std: float = 1e-3,
-                 init_depth: float = 0.0):
+                 init_depth: float = 0.0, scaffold: str = "none"):
         super().__init__()
         cfg = model_config(modality=modality, layers=layers, width=width,
                            depth_fraction=depth_fraction, skip=skip, pairs=pairs, maxpool=maxpool,
                            dropout=dropout, activation=activation, min_depth=min_depth,
-                           output_scale=output_scale, init_std=init_std, init_depth=init_depth)
+                           output_scale=output_scale, init_std=init_std, init_depth=init_depth,
+                           scaffold=scaffold)
         self._config = cfg
         self.modality = modality
         self.image_key = _image_key(modality)
@@ -235,6 +247,8 @@ class DepthCompletionNet(nn.Module):
         self.pairs = cfg["pairs"]
         self.min_depth = cfg["min_depth"]
         self.output_scale = cfg["output_scale"]
+        self.scaffold = cfg["scaffold"]
+        self.scaffold_floor = max(cfg["init_depth"], cfg["min_depth"], 1e-3)  # metres, where the fill is empty
         w, act = cfg["width"], activation
         # Total downsampling factor: conv3..conv(P+1) halve each (P - 1 of them), max-pool once more.
         self.total_stride = 2 ** (self.pairs - 1 + int(cfg["maxpool"]))
@@ -256,7 +270,8 @@ class DepthCompletionNet(nn.Module):
         else:
             n_depth = n_image = width
         if self.use_depth:
-            self.conv1_d = conv_bn_act(KEY_CHANNELS["d"], n_depth, 3, 1, activation)
+            n_channels = KEY_CHANNELS["d"] + (self.scaffold != "none")  # sparse depth (+ its fill)
+            self.conv1_d = conv_bn_act(n_channels, n_depth, 3, 1, activation)
         if self.image_key is not None:
             self.conv1_img = conv_bn_act(KEY_CHANNELS[self.image_key], n_image, 3, 1, activation)
 
@@ -292,7 +307,9 @@ class DepthCompletionNet(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
-        if self.output_scale > 0:
+        if self.scaffold != "none":  # r = 0: the untrained network outputs the scaffold exactly
+            nn.init.zeros_(self.convtf[0].weight)
+        elif self.output_scale > 0:
             nn.init.constant_(self.convtf[0].bias, init_depth / self.output_scale)
 
     # ----------------------------------------------------------------------------- config
@@ -364,9 +381,19 @@ class DepthCompletionNet(nn.Module):
             x = self.dropout(x)
         return torch.cat((x, skips[k]), dim=1) if self.skip else x
 
-    def raw_output(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """Network output before scaling and clipping: N x 1 x H x W float32, metres / output_scale."""
+    def fill(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
+        """The scaffold of ``batch["d"]``: N x 1 x H x W metres (0 = unfilled), or None without one."""
+        if self.scaffold == "none":
+            return None
+        return scaffold_fill(batch["d"], self.scaffold)
+
+    def raw_output(self, batch: Mapping[str, torch.Tensor], scaffold: torch.Tensor | None = None) -> torch.Tensor:
+        """Network output before scaling and clipping: N x 1 x H x W float32, metres / output_scale
+        (with a scaffold: the log-depth correction r). ``scaffold``: ``fill(batch)``, computed if None."""
         inputs = self._inputs(batch)
+        if self.scaffold != "none":
+            scaffold = self.fill(inputs) if scaffold is None else scaffold
+            inputs["d"] = torch.cat((inputs["d"].to(scaffold.dtype), scaffold), dim=1)
         height, width = next(iter(inputs.values())).shape[-2:]
         skips = {1: self._conv1(inputs)}
         x = skips[1] if self.maxpool is None else self.maxpool(skips[1])
@@ -380,9 +407,15 @@ class DepthCompletionNet(nn.Module):
         y = self.convtf(x)
         return y[:, :, :height, :width].float()
 
-    def scale_output(self, raw: torch.Tensor) -> torch.Tensor:
-        """raw (N x 1 x H x W) -> metres: scale x raw in train mode, relu(scale x raw - tau) + tau in eval."""
-        depth = self.output_scale * raw.float()
+    def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None) -> torch.Tensor:
+        """raw (N x 1 x H x W) -> metres: scale x raw in train mode, relu(scale x raw - tau) + tau in eval.
+        With a scaffold (N x 1 x H x W metres): scaffold x exp(raw), the same clip in eval."""
+        if scaffold is None:
+            depth = self.output_scale * raw.float()
+        else:
+            base = torch.where(scaffold > 0, scaffold, torch.full_like(scaffold, self.scaffold_floor))
+            depth = base * torch.exp(raw.float().clamp(-5.0, 5.0))
+            return depth if self.training else depth.clamp(min=self.min_depth)  # exact: the fill itself
         if self.training:
             return depth
         return F.relu(depth - self.min_depth) + self.min_depth
@@ -390,4 +423,5 @@ class DepthCompletionNet(nn.Module):
     def forward(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """batch: "d" N x 1 x H x W metres (0 = none) and/or "rgb" N x 3 x H x W / "g" N x 1 x H x W
         (0..255), as the modality needs. Returns N x 1 x H x W float32 depth in metres."""
-        return self.scale_output(self.raw_output(batch))
+        scaffold = self.fill(batch)
+        return self.scale_output(self.raw_output(batch, scaffold), scaffold)

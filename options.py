@@ -11,6 +11,8 @@ import os
 import re
 from pathlib import Path
 
+from scaffold import SCAFFOLDS
+
 TRAIN_MODES = ("dense", "sparse", "photo", "sparse+photo", "dense+photo")
 INPUTS = ("d", "rgb", "rgbd", "g", "gd")
 # Ranking metrics (metrics.METRIC_DIRECTION keys); duplicated so that --help needs no torch import.
@@ -179,6 +181,10 @@ def _add_model_options(group) -> None:
                        help="depth the untrained network predicts everywhere (its output bias): 0 = the "
                             "reference's init; auto = the median input LiDAR depth of 16 training samples. "
                             "Short runs reach the scene's depth range in a few steps instead of tens")
+    group.add_argument("--scaffold", default="none", choices=SCAFFOLDS,
+                       help="beyond the paper: refine a classical fill of the input LiDAR (nearest or "
+                            "ipbasic): the fill is a second depth input and the output is fill x exp(r), "
+                            "r initialised to 0 (the untrained network outputs the fill); none = the paper")
 
 
 def _init_depth(text: str) -> float | str:
@@ -214,6 +220,10 @@ def _add_training_options(group) -> None:
                        help="continue from a checkpoint, in its run folder and with its options (options given "
                             "again override them); a mid-epoch checkpoint (Ctrl-C, --save-every-steps) "
                             "continues that epoch with the samples it had not seen")
+    group.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
+                       help="start a NEW run from a checkpoint's network and weights (fine-tuning; not "
+                            "--resume: fresh optimiser, schedule and run folder; the network options come "
+                            "from the checkpoint)")
     group.add_argument("--seed", type=int, default=0, help="random seed (process rank is added)")
     group.add_argument("--cpu", action="store_true", help="run on the CPU even if CUDA is available")
     group.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm across processes (torchrun; CUDA only)")
@@ -235,6 +245,10 @@ def _add_loss_options(group) -> None:
                             "network input while the depth loss still scores them, so sparse-depth supervision "
                             "teaches interpolation instead of copying (beyond the paper; default 0 = off, or the "
                             "--loss-preset's)")
+    group.add_argument("--drop-loss", default="all", choices=("all", "dropped"),
+                       help="with --drop-input-points in the sparse modes: the depth loss scores all LiDAR "
+                            "points (all) or only the hidden ones (dropped: predict what the input does not "
+                            "show, so copying the input earns nothing)")
     group.add_argument("--loss-preset", default="paper", choices=sorted(LOSS_PRESETS),
                        help="self-supervised loss: paper = the paper's (every switch below off), ours = "
                             + " + ".join(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
@@ -290,7 +304,8 @@ def _add_eval_options(group) -> None:
     group.add_argument("--final-eval", action="store_true",
                        help="after training: evaluate best.pth with --baselines (metrics JSON/markdown in the run folder)")
     group.add_argument("--baselines", action="store_true",
-                       help="with --evaluate: also evaluate the nearest-neighbour fill of the LiDAR")
+                       help="with --evaluate: also evaluate the classical fills of the LiDAR (nearest "
+                            "neighbour and IP-Basic)")
     group.add_argument("--eval-out", type=Path, default=None,
                        help="with --evaluate: folder for metrics JSON/markdown (default: the checkpoint's)")
     group.add_argument("--predict", type=Path, default=None, metavar="CKPT",
@@ -327,7 +342,7 @@ def explicit_options(argv: list[str] | None = None) -> set[str]:
 
 
 # Options a resumed run takes from the command line, never from the checkpoint.
-NOT_INHERITED = {"resume", "evaluate", "predict", "start_epoch", "test", "save_pred", "baselines",
+NOT_INHERITED = {"resume", "init_from", "evaluate", "predict", "start_epoch", "test", "save_pred", "baselines",
                  "eval_out", "rgb", "sparse", "intrinsics", "out"}
 
 
@@ -358,6 +373,9 @@ def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     if args.train_mode.endswith("photo") and "d" not in args.input:
         raise ValueError(f"--train-mode {args.train_mode} needs sparse depth in the input (PnP poses use "
                          f"it): use --input d, rgbd or gd, not --input {args.input}")
+    if args.scaffold != "none" and "d" not in args.input:
+        raise ValueError(f"--scaffold {args.scaffold} fills the sparse depth: needs --input d, rgbd or gd, "
+                         f"not --input {args.input}")
     if args.batch_size is None:
         args.batch_size = 16 if args.input == "d" else 8
     step, gamma = LR_DECAYS[args.lr_decay]

@@ -84,8 +84,10 @@ class Trainer:
     (training steps of that epoch already done) and ``global_step`` (all steps so far).
     """
 
-    def __init__(self, args: Namespace, ctx: helper.DistContext, resume_state: Mapping[str, Any] | None = None):
+    def __init__(self, args: Namespace, ctx: helper.DistContext, resume_state: Mapping[str, Any] | None = None,
+                 init_state: Mapping[str, Any] | None = None):
         self.args, self.ctx, self.device = args, ctx, ctx.device
+        self.init_state = init_state  # --init-from: the checkpoint whose network this run starts from
         seed_everything(args.seed + ctx.rank)
         self.data_folder = resolve_data_folder(args, ctx)
         self.train_set = build_dataset(args, "train", args.input, self.data_folder)
@@ -133,6 +135,9 @@ class Trainer:
             if net.modality != self.args.input:
                 raise InputError(f"--resume {self.args.resume}: the checkpoint's network takes input "
                                  f"{net.modality!r}, not --input {self.args.input}")
+        elif self.init_state is not None:
+            net = DepthCompletionNet.from_config(self.init_state["model_config"])
+            net.load_state_dict(self.init_state["model"])
         else:
             net = DepthCompletionNet(**model_kwargs(self.args, self.train_set))
         if self.args.sync_bn and self.ctx.distributed:
@@ -210,9 +215,19 @@ class Trainer:
               f"data: {self.data_folder}, layout {a.data_layout} ({len(self.train_set)} train / "
               f"{len(self.val_set)} val samples; val scored on {self.val_gt_title()})\n"
               f"network: ResNet-{a.layers} {self.net.modality}, {count_parameters(self.net) / 1e6:.2f} M parameters; "
-              f"initial output {self.net.to_config()['init_depth']:.2f} m; "
+              f"{self.start_description()}; "
               f"device {self.device}, {self.ctx.world_size} process(es), batch {a.batch_size} per process\n"
               f"training: mode {a.train_mode}, epochs {self.epoch}..{a.epochs - 1}, lr {a.lr:g}", flush=True)
+
+    def start_description(self) -> str:
+        """What the network starts from, for the summary line."""
+        config = self.net.to_config()
+        start = f"weights of {self.args.init_from}" if self.init_state is not None else "initial output"
+        if config.get("scaffold", "none") != "none":
+            return f"scaffold {config['scaffold']} ({start if self.init_state is not None else 'untrained = the fill'})"
+        if self.init_state is not None:
+            return start
+        return f"initial output {config['init_depth']:.2f} m"
 
     # ------------------------------------------------------------------ loop
     def train(self) -> int:
@@ -286,13 +301,15 @@ class Trainer:
 
     def process_batch(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
-        inputs = batch
+        inputs = targets = batch
         if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
             inputs = drop_input_points(batch, self.args.drop_input_points)
+            if getattr(self.args, "drop_loss", "all") == "dropped":  # score only the hidden points
+                targets = {**batch, "d": torch.where(inputs["d"] > 0, torch.zeros_like(batch["d"]), batch["d"])}
         with autocast(self.device, self.amp_dtype):
             pred = self.model(model_inputs(inputs, self.net.modality))
         pred = pred.float()
-        total, parts = self.compute_losses(pred, batch)
+        total, parts = self.compute_losses(pred, targets)
         return pred, total, parts
 
     def compute_losses(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -466,8 +483,37 @@ class Trainer:
         return 130
 
 
+NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold"}
+
+
+def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
+    """--init-from: the checkpoint (network config + weights); the network options of ``args`` are set
+    from it, and one given explicitly that disagrees is an InputError."""
+    if args.resume:
+        raise InputError("--init-from starts a new run from a checkpoint's weights; --resume continues a run: "
+                         "give one of them")
+    try:
+        state = helper.load_checkpoint(args.init_from)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(f"--init-from: {exc}") from None
+    if "model_config" not in state or "model" not in state:
+        raise InputError(f"--init-from {args.init_from}: the checkpoint holds no network")
+    config = DepthCompletionNet.from_config(state["model_config"]).to_config()
+    for option, key in NETWORK_OPTIONS.items():
+        if option in explicit and getattr(args, option) != config[key]:
+            raise InputError(f"--{option} {getattr(args, option)} disagrees with --init-from {args.init_from}, "
+                             f"whose network has {key} {config[key]!r}: omit --{option}")
+        setattr(args, option, config[key])
+    if args.train_mode.endswith("photo") and "d" not in args.input:
+        raise InputError(f"--train-mode {args.train_mode} needs sparse depth in the input, but the --init-from "
+                         f"network takes {args.input!r}")
+    return state
+
+
 def run_training(args: Namespace, argv: list[str] | None) -> int:
-    resume_state = None
+    resume_state = init_state = None
+    if args.init_from:
+        init_state = load_init_state(args, options.explicit_options(argv))
     if args.resume:
         try:
             resume_state = helper.load_checkpoint(args.resume)
@@ -476,7 +522,7 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
     ctx = helper.init_distributed(args.cpu)
     try:
-        trainer = Trainer(args, ctx, resume_state)
+        trainer = Trainer(args, ctx, resume_state, init_state)
         code = trainer.train()
     finally:
         helper.shutdown_distributed()

@@ -1,0 +1,144 @@
+"""Scaffolded completion (--scaffold, beyond the paper), --drop-loss and --init-from."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import main
+import options
+from baselines import ip_basic_fill, nearest_fill
+from dataloaders.depth_io import read_depth_png, write_depth_png
+from model import DepthCompletionNet, count_parameters
+from scaffold import scaffold_fill
+from tests.test_main import CPU, tiny_args, tiny_dataset_root
+from trainer import Trainer
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    return tiny_dataset_root(tmp_path_factory)
+
+
+def sparse_batch(n_batch=2, height=40, width=64, seed=0):
+    """d: N x 1 x H x W metres, ~6 % valid points between 2 and 60 m."""
+    gen = torch.Generator().manual_seed(seed)
+    depth = 2.0 + 58.0 * torch.rand(n_batch, 1, height, width, generator=gen)
+    return {"d": depth * (torch.rand(n_batch, 1, height, width, generator=gen) < 0.06)}
+
+
+@pytest.mark.parametrize("kind,fill", [("nearest", nearest_fill), ("ipbasic", ip_basic_fill)])
+def test_untrained_network_outputs_the_fill_exactly(kind, fill):
+    batch = sparse_batch()
+    expected = torch.from_numpy(np.stack([fill(d[0].numpy())[None] for d in batch["d"]]))
+    assert torch.equal(scaffold_fill(batch["d"], kind), expected)
+    net = DepthCompletionNet("d", 18, width=8, scaffold=kind)
+    with torch.no_grad():
+        assert torch.equal(net.train()(batch), expected)  # fill x exp(0), no clip in train mode
+        assert torch.equal(net.eval()(batch), expected.clamp(min=net.min_depth))
+
+
+def test_scaffold_none_is_the_paper_network_and_the_scaffold_adds_one_input_channel():
+    paper = DepthCompletionNet("rgbd", 18, width=16)
+    assert count_parameters(paper) == count_parameters(DepthCompletionNet("rgbd", 18, width=16, scaffold="none"))
+    scaffolded = DepthCompletionNet("rgbd", 18, width=16, scaffold="ipbasic")
+    n_depth = scaffolded.conv1_d[0].out_channels
+    assert scaffolded.conv1_d[0].in_channels == 2
+    assert count_parameters(scaffolded) - count_parameters(paper) == 3 * 3 * n_depth  # one more input channel
+    config = scaffolded.to_config()
+    assert config["scaffold"] == "ipbasic"
+    assert DepthCompletionNet.from_config(json.loads(json.dumps(config))).to_config() == config
+    with pytest.raises(ValueError, match="scaffold"):
+        DepthCompletionNet("rgb", 18, width=16, scaffold="nearest")
+    with pytest.raises(ValueError, match="scaffold"):
+        DepthCompletionNet("d", 18, width=16, scaffold="bilinear")
+
+
+def test_the_correction_is_learned_and_stays_finite_on_empty_lidar():
+    batch = sparse_batch()
+    target = batch["d"] * 1.1
+    net = DepthCompletionNet("d", 18, width=8, scaffold="nearest").train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(5):
+        pred = net(batch)
+        mask = target > 0
+        loss = (pred[mask] - target[mask]).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0]
+    with torch.no_grad():
+        empty = net.eval()({"d": torch.zeros(1, 1, 40, 64)})
+    assert torch.isfinite(empty).all() and (empty >= net.min_depth).all()
+
+
+def test_scaffold_is_built_from_the_points_kept_and_drop_loss_scores_the_hidden_ones(tiny_root, tmp_path):
+    argv = tiny_args(tiny_root, tmp_path, "-m", "sparse", "-i", "d", "--scaffold", "nearest", "-c", "l1",
+                     "--drop-input-points", "0.5", "--drop-loss", "dropped", "--max-train-samples", "2",
+                     "--lr", "0")
+    trainer = Trainer(options.parse_args(argv), CPU)
+    batch = sparse_batch(height=32, width=96)
+    torch.manual_seed(3)
+    pred, total, _ = trainer.process_batch(batch)
+    torch.manual_seed(3)
+    keep = torch.rand(batch["d"].shape) >= 0.5  # the draw of wiring.drop_input_points
+    kept = torch.where(keep, batch["d"], torch.zeros_like(batch["d"]))
+    fill = scaffold_fill(kept, "nearest")
+    assert torch.equal(pred.detach(), fill)  # untrained: exactly the fill of the kept points
+    hidden = (~keep) & (batch["d"] > 0)
+    assert total.item() == pytest.approx((fill[hidden] - batch["d"][hidden]).abs().mean().item(), rel=1e-5)
+
+
+def test_scaffold_run_evaluate_predict_and_fine_tune_from_its_weights(tiny_root, tmp_path, capsys):
+    result_dir = tmp_path / "runs"
+    argv = tiny_args(tiny_root, result_dir, "-m", "sparse", "-i", "d", "--scaffold", "ipbasic", "-c", "l1",
+                     "--drop-input-points", "0.3", "--drop-loss", "dropped", "--epochs", "1", "-b", "2",
+                     "--max-train-samples", "4", "--max-val-samples", "3", "--lr", "1e-3", "--run-name", "pre")
+    assert main.main(argv) == 0
+    best = result_dir / "pre" / "best.pth"
+    assert json.loads((result_dir / "pre" / "config.json").read_text())["model"]["scaffold"] == "ipbasic"
+
+    out = tmp_path / "eval"
+    assert main.main(["--evaluate", str(best), "--baselines", "--save-pred", str(out / "pred"), "--eval-out",
+                      str(out), "--no-progress", "--max-val-samples", "3", "--cpu"]) == 0
+    record = json.loads((out / "eval_select.json").read_text())
+    assert {"model", "nearest", "ip_basic"} <= set(record["results"])
+    assert len(list((out / "pred").iterdir())) == record["n_samples"] == 2
+
+    sparse = sparse_batch(1, 40, 128)["d"][0, 0].numpy()
+    write_depth_png(tmp_path / "in" / "frame.png", sparse)
+    assert main.main(["--predict", str(best), "--sparse", str(tmp_path / "in" / "frame.png"),
+                      "--intrinsics", str(_k_file(tmp_path)), "--out", str(tmp_path / "pred"), "--cpu"]) == 0
+    depth = read_depth_png(tmp_path / "pred" / "frame_depth.png")
+    assert depth.shape == sparse.shape and (depth > 0).all()
+
+    capsys.readouterr()
+    tune = tiny_args(tiny_root, result_dir, "-m", "sparse+photo", "--init-from", str(best), "--epochs", "1",
+                     "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--lr", "0",
+                     "--run-name", "tune")
+    assert main.main(tune) == 0
+    tuned = json.loads((result_dir / "tune" / "args.json").read_text())
+    assert tuned["input"] == "d" and tuned["scaffold"] == "ipbasic" and tuned["init_from"] == str(best)
+    from helper import load_checkpoint
+    start, end = load_checkpoint(best)["model"], load_checkpoint(result_dir / "tune" / "last.pth")["model"]
+    assert all(torch.equal(start[k], end[k]) for k in start if "running" not in k and "num_batches" not in k)
+
+    assert main.main(tiny_args(tiny_root, result_dir, "--init-from", str(best), "-i", "rgbd")) == 2
+    assert "--input rgbd disagrees with --init-from" in capsys.readouterr().err
+    assert main.main(tiny_args(tiny_root, result_dir, "--init-from", str(tmp_path / "none.pth"))) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        main.main(tiny_args(tiny_root, result_dir, "-i", "rgb", "--scaffold", "nearest"))
+    assert exit_info.value.code == 2 and "--scaffold nearest" in capsys.readouterr().err
+
+
+def _k_file(tmp_path: Path) -> Path:
+    path = tmp_path / "K.txt"
+    path.write_text("100 0 64\n0 100 20\n0 0 1\n")
+    return path
