@@ -1,0 +1,90 @@
+"""Score checkpoints on the real KITTI frames with semi-dense GT, beside nearest fill and IP-Basic.
+
+    python scripts/evaluate_real.py checkpoints/s2d_real_d_ipbasic.pth
+    python scripts/evaluate_real.py A.pth B.pth --data-folder ../shared/realdata/kitti_dc_gt --out docs/results/real
+
+The frames: a folder in the official KITTI depth-completion layout (default ``../shared/realdata/kitti_dc_gt``
+beside the repository: 2 frames of ``--val full`` and 2 of ``--val select``, 352 x 1216 crops). For each
+split, each checkpoint and the two classical fills are scored with the devkit metrics against the
+semi-dense GT (mm, 1/km), and the change against IP-Basic is printed (negative = better). With
+``--out DIR`` the table is written to DIR/real_frames.md and .json. The metrics of a split are means
+over its few frames: a handful of real frames checks transfer, it does not rank close methods.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SPLITS = {"full": "val", "select": "select"}
+KEYS = ("rmse", "mae", "irmse", "imae")
+
+
+def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads: int) -> dict[str, dict]:
+    """{predictor: metrics} of ``val`` ("full" / "select"): every checkpoint, then nearest and ip_basic."""
+    import torch
+
+    import options
+    from evaluate import evaluate_loader
+    from wiring import build_dataset, load_model, make_loader
+    torch.set_num_threads(threads)
+    device = torch.device("cpu")
+    results = {}
+    for index, path in enumerate(checkpoints):
+        net, _ = load_model(path, device)
+        args = options.parse_args(["--evaluate", str(path), "--data-folder", str(data_folder), "--val", val,
+                                   "-w", "0", "-b", "1"])
+        dataset = build_dataset(args, SPLITS[val], net.modality, data_folder)
+        out = evaluate_loader(net, make_loader(dataset, 1, args, device), device, baselines=index == 0)
+        results[path.stem] = out["model"]["gt"]
+        if index == 0:
+            results["nearest"], results["ip_basic"] = out["nearest"]["gt"], out["ip_basic"]["gt"]
+    return results
+
+
+def table(results: dict[str, dict[str, dict]]) -> str:
+    """Markdown table: split, predictor, metrics and the RMSE / MAE change vs IP-Basic."""
+    lines = ["| split | predictor | frames | RMSE (mm) | MAE (mm) | iRMSE (1/km) | iMAE (1/km) | RMSE vs IP-Basic | MAE vs IP-Basic |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for split, predictors in results.items():
+        ref = predictors["ip_basic"]
+        for name, m in predictors.items():
+            change = [f"{100 * (m[k] / ref[k] - 1):+.1f} %" for k in ("rmse", "mae")]
+            lines.append(f"| {split} | {name} | {m['n_images']} | {m['rmse']:.0f} | {m['mae']:.0f} | "
+                         f"{m['irmse']:.2f} | {m['imae']:.2f} | {change[0]} | {change[1]} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoints", nargs="+", type=Path, help="checkpoints to score")
+    parser.add_argument("--data-folder", type=Path, default=REPO.parent / "shared" / "realdata" / "kitti_dc_gt",
+                        help="KITTI depth-completion layout with val and val_selection_cropped GT")
+    parser.add_argument("--splits", nargs="+", choices=sorted(SPLITS), default=["full", "select"])
+    parser.add_argument("--out", type=Path, default=None, help="folder for real_frames.md / .json")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    for path in args.checkpoints:
+        if not path.is_file():
+            parser.error(f"checkpoint {path}: no such file")
+    if not args.data_folder.is_dir():
+        parser.error(f"--data-folder {args.data_folder}: no such folder")
+    results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads) for val in args.splits}
+    text = table(results)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "real_frames.md").write_text(f"# Real KITTI frames with semi-dense GT ({args.data_folder.name})\n\n"
+                                                 f"{text}\n")
+        (args.out / "real_frames.json").write_text(json.dumps(
+            {"data_folder": str(args.data_folder), "checkpoints": [str(p) for p in args.checkpoints],
+             "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
