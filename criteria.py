@@ -18,9 +18,14 @@ in ``scales`` (default ``(2, 4, 8, 16, 32)``, as the reference implementation):
 * a pooled pixel counts when the warp is valid (``inverse_warp``: depth > 0, in front of the
   nearby camera, inside the nearby image), its sample's pose is valid, and **more than half of its
   full-resolution sub-pixels are in the caller's mask** (``mask_threshold = 0.5``; the reference
-  effectively counts a pooled pixel if any sub-pixel is in the mask);
+  keeps a pooled pixel only when *all* its sub-pixels are in the mask: it truncates the pooled
+  float mask with ``.byte()``, so 0.75 becomes 0);
 * the scale's value is the mean error over the counted pixels of the whole batch, weighted by
-  ``1 / s`` (the paper's weighting; the reference code weights its scales by ``s / 64`` instead).
+  ``1 / s``, as in the paper and the reference code (which weights its pyramid, listed coarsest
+  first, by ``2 ** (i - 5)``: 1/32 for s = 32 ... 1/2 for s = 2). A sample whose pose is not valid
+  (PnP failed, or a static pair) counts no pixel; the reference warps the current image by the
+  identity for it and keeps those pixels, with zero error, in the mean, which scales its
+  photometric term down by the share of such samples in the batch.
 
 The value is the sum over scales.
 """

@@ -13,7 +13,7 @@ import torch
 
 import helper
 import options
-from metrics import METRIC_KEYS, MetricAccumulator, format_metrics_table
+from metrics import METRIC_KEYS, MetricAccumulator, as_devkit_scores, format_metrics_table
 from wiring import (InputError, amp_settings, build_dataset, load_model, make_loader, predict_batch,
                     resolve_data_folder)
 
@@ -38,14 +38,18 @@ def top_region_mask(gt: torch.Tensor) -> torch.Tensor:
 
 class EvaluationAccumulator:
     """Devkit metrics (mean of per-image values) of one predictor, against the semi-dense GT and,
-    on the synthetic set, against the dense GT over the full frame and over the top region."""
+    on the synthetic set, against the dense GT over the full frame and over the top region.
+
+    The prediction is scored as the devkit scores it once saved as a PNG (``metrics.as_devkit_scores``:
+    1/256 m steps, at most 255.996 m, missing pixels filled by the devkit's rule), so these numbers
+    are the devkit's on the files ``--save-pred`` writes."""
 
     def __init__(self):
         self.parts = defaultdict(MetricAccumulator)
 
     def add(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> None:
         """pred: N x 1 x H x W metres; batch: with "gt" and optionally "gt_dense" (N x 1 x H x W)."""
-        pred = pred.detach().float().cpu()
+        pred = as_devkit_scores(pred.detach().float().cpu())
         gt = batch["gt"].cpu() if "gt" in batch else None
         if gt is not None:
             self.parts["gt"].add(pred, gt)
@@ -166,7 +170,8 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     save_pred = args.save_pred
     if args.test and save_pred is None:
         save_pred = out_dir / "test_submission"
-    print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples)", flush=True)
+    size = evaluated_size(dataset)
+    print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples, {size})", flush=True)
     results = evaluate_loader(net, loader, device, amp_dtype=amp_dtype, channels_last=args.channels_last,
                               baselines=args.baselines and not args.test, save_pred=save_pred,
                               file_names=prediction_file_names(dataset), with_metrics=not args.test,
@@ -175,12 +180,12 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
         print(f"KITTI submission ({len(dataset)} uint16 PNGs): {save_pred}")
         return 0
     titles = {"gt": gt_title(dataset.gt_kind, getattr(dataset.config, "holdout_fraction", None))}
-    print(results_table(results, titles=titles))
+    print(f"devkit metrics on {split}, {size}:\n{results_table(results, titles=titles)}")
     record = {"checkpoint": str(args.evaluate), "split": split, "data_folder": str(data_folder),
               "data_layout": args.data_layout, "gt_kind": dataset.gt_kind, "n_samples": len(dataset),
-              "results": results}
+              "image_size": size, "results": results}
     helper.write_json(out_dir / f"eval_{split}.json", record)
-    helper.atomic_write_text(out_dir / f"eval_{split}.md", f"# {args.evaluate} on {split}\n\n"
+    helper.atomic_write_text(out_dir / f"eval_{split}.md", f"# {args.evaluate} on {split}, {size}\n\n"
                              f"{results_table(results, markdown=True, titles=titles)}\n")
     print(f"metrics written to {out_dir / f'eval_{split}.json'} and .md")
     if save_pred is not None:
@@ -188,12 +193,22 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     return 0
 
 
+def evaluated_size(dataset) -> str:
+    """The image size the samples of ``dataset`` are scored at, for table titles: "H x W pixels"
+    (``--crop``, else the loader's default crop, read from the first sample's input)."""
+    crop = getattr(dataset.config, "crop_hw", None)
+    if crop is None and len(dataset) and hasattr(dataset, "input_depth"):
+        crop = dataset.input_depth(0).shape
+    return "size unknown" if crop is None else f"{crop[0]} x {crop[1]} pixels"
+
+
 DATA_PATH_OPTIONS = ("data_folder", "raw_folder", "cache_dir", "projection_cache")
-DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation")
+DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation", "crop")
 
 
 def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: set[str]) -> Namespace:
-    """Evaluate on the checkpoint's data (folder, layout, drives, val / held-out shares) unless told otherwise.
+    """Evaluate on the checkpoint's data (folder, layout, drives, val / held-out shares, --crop, so that
+    --evaluate and --final-eval score what val.csv scored) unless told otherwise.
 
     Raises ValueError (naming the option) when the result is inconsistent, e.g. --val select on raw drives.
     """

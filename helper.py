@@ -2,20 +2,32 @@
 TensorBoard, depth visualisation and point clouds.
 
 Checkpoints hold only tensors and plain Python data, so ``torch.load(path, weights_only=True)``
-reads them; every file here is written atomically (temporary file in the same folder, fsync,
-``os.replace``), so a process killed at any moment leaves either the old or the new file.
+reads them; ``load_checkpoint`` first checks the archive's CRCs (``torch.load`` does not). Every
+file here is written atomically (uniquely named temporary file in the same folder, fsync,
+``os.replace``), so a process killed at any moment leaves either the old or the new file; a write
+that fails (full disk, read-only folder) raises ``WriteError``, one line naming the file and the
+cause. ``RunLock`` keeps a second process out of a run folder.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
+import fcntl
 import io
 import json
 import math
 import os
 import random
+import re
 import signal
+import socket
+import tempfile
 import threading
 import time
+import warnings
+import weakref
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -36,31 +48,155 @@ COLORMAP_IDS = {"turbo": cv2.COLORMAP_TURBO, "jet": cv2.COLORMAP_JET, "magma": c
 
 # ============================================================================ files and JSON
 
+class WriteError(OSError):
+    """A file of a run (checkpoint, log, image) could not be written: full disk, read-only folder.
+    The message names the file and the cause in one line; the file's previous content is intact."""
+
+
+def write_failure(path: str | os.PathLike, exc: BaseException, what: str = "write") -> WriteError:
+    """A ``WriteError`` "cannot write PATH: CAUSE"; the cause is the OSError in ``exc``'s chain when there
+    is one (torch.save reports a full disk as a RuntimeError raised from it)."""
+    cause, seen = exc, set()
+    while cause is not None and id(cause) not in seen and not (isinstance(cause, OSError) and cause.errno):
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    if isinstance(cause, OSError) and cause.errno:
+        reason = cause.strerror or os.strerror(cause.errno)
+    else:
+        reason = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+    error = WriteError(f"cannot {what} {path}: {reason}")
+    if isinstance(cause, OSError):
+        error.errno = cause.errno
+    return error
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[io.BufferedWriter], None]) -> Path:
-    """Call ``write(binary file)`` on a temporary file next to ``path``, fsync it, rename onto ``path``."""
+    """Call ``write(binary file)`` on a temporary file next to ``path``, fsync it, rename onto ``path``.
+
+    The temporary file has a unique name (``.NAME.<random>.tmp``), so concurrent writers never share
+    one. Any failure (full disk, read-only folder) raises ``WriteError`` and leaves ``path`` as it was.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = None
     try:
-        with open(tmp, "wb") as handle:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with open(fd, "wb") as handle:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except WriteError:
+        raise
+    except (OSError, RuntimeError) as exc:  # torch.save: RuntimeError "[enforce fail ...]" from the OSError
+        raise write_failure(path, exc) from exc
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
     return path
 
 
+def check_writable(folder: str | os.PathLike) -> None:
+    """Create ``folder`` if needed and write (and drop) a temporary file in it: ``WriteError`` naming the
+    folder when it is read-only or full, before any long work."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder, prefix=".write_check."):
+            pass
+    except OSError as exc:
+        raise write_failure(folder, exc, "write in") from None
+
+
+TEMP_FILE_PATTERNS = (".*.tmp", "images/.*.tmp.png")
+
+
 def remove_stale_temp_files(folder: str | os.PathLike) -> list[Path]:
-    """Delete the temporary files ``atomic_write`` leaves behind when its process is killed mid-write."""
+    """Delete the temporary files ``atomic_write`` (and the image writers) leave behind when their process
+    is killed mid-write. Call it only while holding the folder's ``RunLock``."""
     removed = []
-    for path in Path(folder).glob(".*.tmp"):
-        if path.is_file():
-            path.unlink()
-            removed.append(path)
+    for pattern in TEMP_FILE_PATTERNS:
+        for path in Path(folder).glob(pattern):
+            try:
+                if path.is_file():
+                    path.unlink()
+                    removed.append(path)
+            except OSError:  # read-only folder: the next write there reports it
+                continue
     return removed
+
+
+class RunFolderBusy(RuntimeError):
+    """Another process holds the run folder's lock."""
+
+
+class RunLock:
+    """Exclusive lock of a run folder (``RUN/.lock``, ``flock``): one training process per run folder.
+
+    The kernel drops the lock when the process ends, however it ends (kill -9 included), so a lock is
+    never stale. Forked children (DataLoader workers) close their inherited copy at once
+    (``_drop_inherited_locks``), so a worker outliving its trainer never keeps the folder locked. The
+    file holds the owner ("process PID on HOST") for the message of the refused one.
+    """
+
+    NAME = ".lock"
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self._fd: int | None = None
+        path = self.folder / self.NAME
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise write_failure(path, exc, "create the lock file") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 200, 0).decode("utf-8", errors="replace").strip() or "another process"
+            os.close(fd)
+            raise RunFolderBusy(f"run folder {self.folder} is in use by {owner} (a training or --resume of this "
+                                "run); wait until it ends, or stop it") from None
+        except OSError as exc:
+            if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL):
+                os.close(fd)
+                raise write_failure(path, exc, "lock") from None
+            warnings.warn(  # a file system without flock (some network mounts): run, but unguarded
+                f"cannot lock the run folder {self.folder} ({exc.strerror}): a second process on it "
+                "would not be stopped")
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"process {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        except OSError:  # a full disk: the lock holds all the same, only the owner line is missing
+            pass
+        self._fd = fd
+        _HELD_LOCKS.add(self)
+
+    def release(self) -> None:
+        """Drop the lock (the file stays: removing it would race with a process opening it)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        _HELD_LOCKS.discard(self)
+
+    def __del__(self):
+        with contextlib.suppress(Exception):  # at interpreter exit the module may be half torn down
+            self.release()
+
+
+_HELD_LOCKS: "weakref.WeakSet[RunLock]" = weakref.WeakSet()
+
+
+def _drop_inherited_locks() -> None:
+    """In a forked child: close the copies of the parent's lock files (the parent keeps its locks)."""
+    for lock in list(_HELD_LOCKS):
+        if lock._fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(lock._fd)
+            lock._fd = None
+    _HELD_LOCKS.clear()
+
+
+os.register_at_fork(after_in_child=_drop_inherited_locks)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -110,14 +246,17 @@ def run_folder_name(args, timestamp: str | None = None) -> str:
 def create_run_dir(result_dir: str | os.PathLike, name: str) -> Path:
     """Create ``result_dir/name`` (``name-2``, ``name-3``, ... if it exists). Returns the folder."""
     result_dir = Path(result_dir)
-    result_dir.mkdir(parents=True, exist_ok=True)
-    for index in range(1, 1000):
-        candidate = result_dir / (name if index == 1 else f"{name}-{index}")
-        try:
-            candidate.mkdir()
-            return candidate
-        except FileExistsError:
-            continue
+    try:
+        result_dir.mkdir(parents=True, exist_ok=True)
+        for index in range(1, 1000):
+            candidate = result_dir / (name if index == 1 else f"{name}-{index}")
+            try:
+                candidate.mkdir()
+                return candidate
+            except FileExistsError:
+                continue
+    except OSError as exc:  # read-only, full, or a file in the way
+        raise write_failure(result_dir / name, exc, "create the run folder") from None
     raise FileExistsError(f"cannot create a new run folder for {name} under {result_dir}")
 
 
@@ -151,9 +290,12 @@ class CsvLog:
         elif set(row) - set(header):
             self._rewrite(header + [key for key in row if key not in header], self.read() + [row])
         else:
-            with open(self.path, "a", newline="") as handle:
-                csv.DictWriter(handle, fieldnames=header, restval="").writerow(row)
-                handle.flush()
+            try:
+                with open(self.path, "a", newline="") as handle:
+                    csv.DictWriter(handle, fieldnames=header, restval="").writerow(row)
+                    handle.flush()
+            except OSError as exc:  # a row cut short is dropped on resume (drop_epochs_from)
+                raise write_failure(self.path, exc) from None
 
     def drop_epochs_from(self, epoch: int) -> int:
         """Remove rows with epoch >= ``epoch`` (and unreadable ones); returns how many were removed."""
@@ -231,15 +373,49 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
     return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
+def checkpoint_file_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` is not an intact checkpoint file, or None: empty, not a zip archive, or a member whose
+    bytes no longer match the CRC-32 stored when it was written (``torch.load`` does not check it)."""
+    size = Path(path).stat().st_size
+    if size == 0:
+        return "the file is empty (0 bytes: its write was cut short, or it was never a checkpoint)"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except zipfile.BadZipFile:
+        return f"not a PyTorch checkpoint archive ({size} bytes; truncated, overwritten or another kind of file)"
+    except Exception as exc:  # noqa: BLE001 (damaged headers surface as struct, zlib, EOF, ... errors)
+        return f"the archive is damaged ({type(exc).__name__}: {exc})"
+    if damaged is not None:
+        return (f"the file is damaged: the bytes of {damaged} no longer match the checksum stored when it "
+                "was written (disk or copy error)")
+    return None
+
+
+def _unpickling_problem(exc: BaseException) -> str:
+    """One line on why ``torch.load(weights_only=True)`` refused a file (never torch's advice to retry
+    with ``weights_only=False``, which would run arbitrary code)."""
+    text = str(exc)
+    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+    if found:
+        return (f"it holds a Python object ({found.group(1)}) besides tensors and plain data; this toolkit "
+                "reads only such weights-only checkpoints and never unpickles arbitrary objects")
+    lines = [line.strip() for line in text.splitlines() if line.strip() and "weights_only" not in line.lower()]
+    return lines[0] if lines else f"unreadable ({type(exc).__name__})"
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint with ``weights_only=True``; errors name the file."""
+    """Read a checkpoint with ``weights_only=True`` after checking the archive's CRCs; errors name the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    problem = checkpoint_file_problem(path)
+    if problem is not None:
+        raise ValueError(f"cannot read checkpoint {path}: {problem}")
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # unpickling errors come in many types
-        raise ValueError(f"cannot read checkpoint {path}: {exc}") from None
+        raise ValueError(f"cannot read checkpoint {path}: {_unpickling_problem(exc)}") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a checkpoint of this toolkit (format {CHECKPOINT_FORMAT})")
     return state
@@ -277,11 +453,19 @@ def init_distributed(force_cpu: bool) -> DistContext:
     else:
         device = torch.device("cpu")
     if world_size > 1 and not dist.is_initialized():
+        # torch.distributed.nn.functional binds ``group=group.WORLD`` as the default argument of ten
+        # functions when it is first imported, and DistributedDataParallel imports it (through
+        # torch._dynamo). Imported after the process group exists, those defaults hold the WORLD group
+        # for good: destroy_process_group cannot free it, and its gloo threads (pt_gloo_runloop,
+        # gloo_tcp_loop) live on into interpreter teardown, which then aborts now and then with
+        # "terminate called without an active exception". Imported first, the defaults are None.
+        import torch.distributed.nn.functional as _defaults_bound_first  # noqa: F401
         dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world_size)
     return DistContext(rank=rank, world_size=world_size, local_rank=local_rank, device=device)
 
 
 def shutdown_distributed() -> None:
+    """Destroy the process group (its backend threads end here, not at interpreter exit)."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
 
@@ -463,12 +647,68 @@ def dilate_sparse(depth: np.ndarray, size: int = 3) -> np.ndarray:
     return cv2.dilate(depth, np.ones((size, size), np.uint8)) if size > 1 else depth
 
 
+def _text_scale(height_px: int) -> tuple[float, int]:
+    """cv2.FONT_HERSHEY_SIMPLEX scale and thickness whose capital letters are about ``height_px`` tall."""
+    return height_px / 22.0, 1
+
+
+def _put_text(image: np.ndarray, text: str, x: int, baseline: int, height_px: int) -> None:
+    scale, thickness = _text_scale(height_px)
+    cv2.putText(image, text, (int(x), int(baseline)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness,
+                cv2.LINE_AA)
+
+
+def _text_width(text: str, height_px: int) -> int:
+    scale, thickness = _text_scale(height_px)
+    return cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)[0][0]
+
+
+def color_bar(width: int, max_depth: float, colormap: str = "turbo", text_px: int = 10) -> np.ndarray:
+    """A labelled depth colour bar, ``width`` pixels wide: the map of ``colorize_depth`` from 0 m (left,
+    the hot end: near) to ``max_depth`` (right: far), ticks labelled in metres, on white.
+
+    Returns:
+        h x width x 3 uint8 RGB, h = about 3.2 x ``text_px`` (the bar, then the labels).
+    """
+    if width < 8:
+        raise ValueError(f"color_bar: width must be >= 8 pixels, got {width}")
+    margin = max(2, text_px // 2)
+    bar_h, label_h = max(4, text_px), text_px + margin
+    out = np.full((margin + bar_h + label_h + margin // 2, width, 3), 255, np.uint8)
+    inner = width - 2 * margin
+    depths = np.linspace(1e-6, max_depth, max(inner, 2), dtype=np.float32)[None, :]
+    strip = colorize_depth(np.repeat(depths, bar_h, axis=0), max_depth, colormap)
+    out[margin:margin + bar_h, margin:margin + strip.shape[1]] = strip[:, :inner]
+    unit = f"{max_depth:g} m"
+    n_ticks = 5 if inner >= 5 * (_text_width(unit, text_px) + margin) else 2
+    baseline = margin + bar_h + label_h - margin // 2
+    for k in range(n_ticks):
+        value = max_depth * k / (n_ticks - 1)
+        label = f"{value:.3g} m" if k == n_ticks - 1 else f"{value:.3g}"
+        x = margin + round(k * (inner - 1) / (n_ticks - 1))
+        out[margin + bar_h:margin + bar_h + margin // 2 + 1, x] = 0  # tick
+        text_w = _text_width(label, text_px)
+        _put_text(out, label, min(max(0, x - text_w // 2), width - text_w), baseline, text_px)
+    return out
+
+
+def with_color_bar(image: np.ndarray, max_depth: float, colormap: str = "turbo") -> np.ndarray:
+    """``image`` (H x W x 3 uint8, a colourised depth map) with ``color_bar`` below it."""
+    text_px = int(np.clip(image.shape[1] // 40, 8, 16))
+    return np.concatenate([image, color_bar(image.shape[1], max_depth, colormap, text_px)], axis=0)
+
+
+GRID_TITLES = ("image", "LiDAR (input)", "prediction", "GT")
+
+
 def comparison_grid(rows: Iterable[Mapping[str, Any]], max_depth: float, colormap: str = "turbo",
-                    gap: int = 2) -> np.ndarray:
-    """One row per sample: rgb | sparse | prediction | GT (GT black where absent).
+                    gap: int = 2, titles: tuple[str, str, str, str] = GRID_TITLES) -> np.ndarray:
+    """Column titles, one row per sample: rgb | sparse | prediction | GT (GT black where absent), then a
+    colour bar labelled in metres (``color_bar``: the scale of the three depth columns).
 
     Args:
         rows: dicts with "rgb" (3 x H x W, 0..255), "d", "pred", optional "gt" (1 x H x W metres).
+        titles: the four column titles (say which GT the last column shows).
     Returns:
         H_total x W_total x 3 uint8 RGB image with ``gap``-pixel white separators.
     """
@@ -483,7 +723,17 @@ def comparison_grid(rows: Iterable[Mapping[str, Any]], max_depth: float, colorma
         rendered.append(_hstack(tiles, gap))
     if not rendered:
         raise ValueError("comparison_grid needs at least one row")
-    return _vstack(rendered, gap)
+    tile_w = (rendered[0].shape[1] - 3 * gap) // 4
+    text_px = int(np.clip(tile_w // 16, 8, 16))
+    header = np.full((text_px * 2, rendered[0].shape[1], 3), 255, np.uint8)
+    for index, title in enumerate(titles):
+        while len(title) > 1 and _text_width(title, text_px) > tile_w - 2:
+            title = title[:-2] + "."
+        left = index * (tile_w + gap)
+        _put_text(header, title, left + max(0, (tile_w - _text_width(title, text_px)) // 2), text_px * 3 // 2,
+                  text_px)
+    bar = color_bar(rendered[0].shape[1], max_depth, colormap, text_px)
+    return np.concatenate([header, _vstack(rendered, gap), bar], axis=0)
 
 
 def _hstack(tiles: list[np.ndarray], gap: int) -> np.ndarray:
@@ -503,8 +753,20 @@ def _vstack(tiles: list[np.ndarray], gap: int) -> np.ndarray:
 
 
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
-    """H x W x 3 uint8 RGB -> PNG (atomic)."""
-    write_rgb(path, image)
+    """H x W x 3 uint8 RGB -> PNG (atomic; ``WriteError`` when it cannot be written)."""
+    try:
+        write_rgb(path, image)
+    except OSError as exc:
+        if exc.errno:
+            raise write_failure(path, exc) from None
+        raise WriteError(f"cannot write {path}: the PNG encoder failed (full disk or read-only folder?)") from None
+
+
+def tensors_finite(tensors: Iterable[torch.Tensor]) -> bool:
+    """Whether every element of ``tensors`` is finite (max and min propagate NaN; one sync in all)."""
+    extremes = [e.float() for t in tensors if t.is_floating_point() and t.numel()
+                for e in (t.detach().amax(), t.detach().amin())]
+    return not extremes or bool(torch.isfinite(torch.stack(extremes)).all())
 
 
 # ============================================================================ point clouds

@@ -15,6 +15,7 @@ import sys
 import torch
 
 import options
+from helper import WriteError
 from wiring import InputError
 
 
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
             return run_evaluate(args, argv)
         from trainer import run_training
         return run_training(args, argv)
-    except InputError as exc:
+    except (InputError, WriteError) as exc:  # WriteError: a full disk or read-only folder, files intact
         print(f"main.py: error: {exc}", file=sys.stderr)
         return 2
 

@@ -27,11 +27,12 @@ depth-completion / prediction development kit, function ``depthError``):
   ``sqErrorRel`` / ``absErrorRel`` in percent; multiply by 100 to compare with it.
 - ``sq_rel`` is the devkit's ``d^2 / gt^2``, not the ``d^2 / gt`` of Eigen et al.
 - The ``delta`` thresholds are not in the devkit; they are the usual ones of the depth literature.
-- The devkit reads the prediction from a uint16 PNG, so every valid prediction is at least
-  1/256 m, and pixels stored as 0 are filled by ``interpolateBackground`` before evaluation.
-  Here predictions are used as given, clamped below at ``MIN_PRED_DEPTH`` = 1e-3 m so that a
-  prediction <= 0 gives a large but finite error instead of inf / NaN. Code that evaluates
-  PNG files with holes should fill them the devkit's way first.
+- The devkit reads the prediction from a uint16 PNG (1/256 m steps, at most 255.996 m, 0 =
+  missing) and fills the missing pixels by ``interpolateBackground`` before evaluation.
+  ``compute_depth_metrics`` uses predictions as given, clamped below at ``MIN_PRED_DEPTH`` = 1e-3 m
+  so that a prediction <= 0 gives a large but finite error instead of inf / NaN;
+  ``as_devkit_scores`` turns a prediction into what the devkit scores on its saved PNG (the
+  evaluation code, ``evaluate.EvaluationAccumulator``, scores that).
 - Sums are taken in float64 (the devkit uses float32).
 """
 from __future__ import annotations
@@ -65,6 +66,67 @@ _DELTA_BASE = 1.25
 # Per-pixel quantities summed per image; _finalise turns their means into the metrics.
 _SUM_NAMES = ("abs_err", "sq_err", "abs_inv", "sq_inv", "abs_log", "sq_log", "log",
               "abs_rel", "sq_rel", "delta1", "delta2", "delta3")
+
+
+PNG_SCALE = 256.0  # KITTI depth PNGs: uint16 = metres x 256 (dataloaders.depth_io.DEPTH_SCALE)
+
+
+def devkit_fill(depth: np.ndarray) -> np.ndarray:
+    """The devkit's ``DepthImage::interpolateBackground`` (``devkit/cpp/io_depth.h``) of one H x W map.
+
+    Pixels <= 0 (or non-finite) are holes. Row by row: a hole between two valid pixels takes the
+    smaller of those two depths, holes before the first / after the last valid pixel take that
+    pixel's depth; then column by column, rows above the first / below the last row with any
+    valid pixel take that row's depths. Rows without a valid pixel between valid rows stay holes
+    (returned as 0; the devkit would read them as -1 m).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"devkit_fill: depth must be H x W, got shape {depth.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    depth = np.where(valid, depth, 0.0)
+    height, width = depth.shape
+    columns = np.broadcast_to(np.arange(width), (height, width))
+    left = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)  # last valid column at or left of u
+    right = np.minimum.accumulate(np.where(valid, columns, width)[:, ::-1], axis=1)[:, ::-1]
+    has_left, has_right = left >= 0, right < width
+    left_depth = np.take_along_axis(depth, left.clip(0, width - 1), axis=1)
+    right_depth = np.take_along_axis(depth, right.clip(0, width - 1), axis=1)
+    filled = np.where(valid, depth,
+                      np.where(has_left & has_right, np.minimum(left_depth, right_depth),
+                               np.where(has_left, left_depth, np.where(has_right, right_depth, 0.0))))
+    rows = np.flatnonzero(valid.any(axis=1))
+    if rows.size:
+        filled[:rows[0]] = filled[rows[0]]
+        filled[rows[-1] + 1:] = filled[rows[-1]]
+    return filled
+
+
+def as_devkit_scores(pred):
+    """What the KITTI devkit scores for a prediction saved as a depth PNG (``--save-pred``).
+
+    The saved PNG holds ``round(256 d)`` clipped to uint16 (so at most 65535 / 256 = 255.996 m, in
+    steps of 1/256 m; non-finite or <= 0 becomes 0 = missing), and the devkit fills the missing
+    pixels with ``devkit_fill`` before computing its errors. Scoring this instead of the raw floats
+    makes the float metrics equal to the devkit's on the saved files.
+
+    Args:
+        pred: predicted depth, metres: H x W, 1 x H x W or N x 1 x H x W (numpy array or torch tensor).
+    Returns:
+        the same shape and type (a float32 tensor on the input's device, or a float64 array).
+    """
+    is_tensor = isinstance(pred, torch.Tensor)
+    array = pred.detach().float().cpu().numpy() if is_tensor else np.asarray(pred, dtype=np.float64)
+    shape = array.shape
+    if array.ndim < 2:
+        raise ValueError(f"as_devkit_scores: pred must be H x W, 1 x H x W or N x 1 x H x W, got {shape}")
+    array = np.where(np.isfinite(array) & (array > 0), array.astype(np.float64), 0.0)
+    stored = np.clip(np.round(array * PNG_SCALE), 0, 65535) / PNG_SCALE
+    images = stored.reshape(-1, shape[-2], shape[-1])
+    out = np.stack([devkit_fill(image) for image in images]).reshape(shape)
+    if is_tensor:
+        return torch.from_numpy(out.astype(np.float32)).to(pred.device)
+    return out
 
 
 def is_better(metric: str, value: float, reference: float | None) -> bool:
@@ -134,6 +196,17 @@ class MetricAccumulator:
             self._sums[key] += value
         self._n_pixels += int(metrics["n_pixels"])
         self.count += 1
+
+    def state_dict(self) -> dict:
+        """The sums and counts as plain data (a checkpoint of a partly trained epoch keeps them)."""
+        return {"sums": dict(self._sums), "n_pixels": self._n_pixels, "count": self.count,
+                "n_skipped": self.n_skipped}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        """Continue from what ``state_dict`` returned."""
+        self._sums = {key: float(state["sums"].get(key, 0.0)) for key in METRIC_KEYS}
+        self._n_pixels, self.count = int(state["n_pixels"]), int(state["count"])
+        self.n_skipped = int(state["n_skipped"])
 
     def mean(self) -> dict:
         """Per-image metrics averaged over the ``count`` images.
@@ -314,5 +387,7 @@ def _format_value(value, digits: int) -> str:
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     if isinstance(value, (float, np.floating)):
-        return f"{float(value):.{digits}g}" if abs(value) < 10 ** digits else f"{float(value):.1f}"
+        # ``digits`` significant digits; values of ``digits`` or more integer digits are rounded to an
+        # integer (14701.7 -> 14702), as their neighbours in the column are
+        return f"{float(value):.{digits}g}" if abs(value) < 10 ** digits else f"{float(value):.0f}"
     return str(value)

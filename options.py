@@ -7,8 +7,10 @@ inconsistent combinations with a message naming the option.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
+import warnings
 from pathlib import Path
 
 from scaffold import SCAFFOLDS
@@ -129,9 +131,19 @@ def _add_data_options(group) -> None:
     group.add_argument("--holdout-fraction", type=float, default=0.1,
                        help="kitti_raw / folder: share of each validation frame's LiDAR points withheld from "
                             "the input and scored as ground truth")
-    group.add_argument("--static-translation", type=float, default=0.1,
-                       help="metres: a nearby frame whose PnP translation is shorter is a static pair (car "
-                            "stood still) and gets no photometric loss; 0 = keep every pair")
+    group.add_argument("--no-val-guard", action="store_true",
+                       help="kitti_raw / folder: keep the training frames next to the validation frames that "
+                            "are near-duplicates of them (their LiDAR, copied, predicts a validation frame's "
+                            "held-out points better than the frame's own points do: a slow or standing car); "
+                            "by default they are left out of training, with a warning")
+    group.add_argument("--static-parallax", type=float, default=1.0, metavar="PX",
+                       help="pixels: a nearby frame whose PnP translation moves the LiDAR points by less than "
+                            "this (median) is a static pair (no parallax: the car stood still or crept) and "
+                            "gets no photometric loss; 0 = off")
+    group.add_argument("--static-translation", type=float, default=0.0, metavar="M",
+                       help="metres: also a static pair when the PnP translation is shorter; 0 = off (the "
+                            "reference implementation uses 0.1, which marks a car creeping at 8-10 cm per "
+                            "frame as standing still)")
     group.add_argument("-i", "--input", default="rgbd", choices=INPUTS, help="network input modality")
     group.add_argument("--val", default=None, choices=("select", "full"),
                        help="validation set: depth_selection/val_selection_cropped (1000 KITTI frames) or the "
@@ -314,12 +326,16 @@ def _add_eval_options(group) -> None:
     group.add_argument("--sparse", type=Path, default=None,
                        help="with --predict: sparse depth PNG (uint16, metres x 256) or folder")
     group.add_argument("--intrinsics", type=Path, default=None,
-                       help="with --predict: 9-number K file, folder of them, or KITTI calib_cam_to_cam.txt")
+                       help="with --predict: 9-number K file, folder of them, or KITTI calib_cam_to_cam.txt "
+                            "(for the .ply point clouds; without it only the depth PNGs are written)")
     group.add_argument("--camera", default="image_02", help="camera of a calib_cam_to_cam.txt")
     group.add_argument("--out", type=Path, default=None, help="with --predict: output folder")
     group.add_argument("--ply", default="binary", choices=("binary", "ascii"), help="point cloud format")
     group.add_argument("--ply-max-depth", type=float, default=None,
                        help="drop points farther than this (m) from the point cloud")
+    group.add_argument("--color-bar", action="store_true",
+                       help="with --predict: add a colour bar labelled in metres below each <stem>_depth_color.png "
+                            "(the per-epoch comparison images always have one)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -361,6 +377,10 @@ def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]
         elif isinstance(value, list) and isinstance(getattr(args, name), tuple):
             value = tuple(value)
         setattr(merged, name, value)
+    if "lr_decay" in explicit:  # a schedule given again replaces the saved one's step and factor
+        for name in ("lr_step", "lr_gamma"):
+            if name not in explicit:
+                setattr(merged, name, getattr(args, name))
     return merged
 
 
@@ -427,6 +447,10 @@ def apply_loss_preset(args: argparse.Namespace) -> None:
     """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth,
     --w-smooth and --drop-input-points (an explicit value wins over the preset's)."""
     preset = LOSS_PRESETS[args.loss_preset]
+    if args.w_smooth is not None and not args.train_mode.endswith("photo") and args.evaluate is None \
+            and args.predict is None:
+        warnings.warn(f"--w-smooth {args.w_smooth:g} has no effect with --train-mode {args.train_mode}: only the "
+                      "photometric modes (photo, sparse+photo, dense+photo) have a smoothness term", stacklevel=4)
     for name, value in preset.items():
         if isinstance(value, bool):
             setattr(args, name, getattr(args, name) or value)
@@ -451,12 +475,18 @@ def _check_actions(args: argparse.Namespace) -> None:
         for name in ("rgb", "sparse", "intrinsics", "out"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} is only used with --predict CKPT")
+        if args.color_bar:
+            raise ValueError("--color-bar is only used with --predict CKPT")
     if args.split is not None and args.input not in ("rgbd", "gd"):
         raise ValueError(f"--split sets the depth/image branches of conv1: needs --input rgbd or gd, "
                          f"not {args.input}")
 
 
 def _check_ranges(args: argparse.Namespace) -> None:
+    """Every numeric option finite and in its range (before any data work): ValueError naming the option."""
+    for name, value in vars(args).items():  # nan / inf parse as floats
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
     positive = {"epochs": args.epochs, "print_freq": args.print_freq, "near_window": args.near_window,
                 "max_nonfinite": args.max_nonfinite}
     for name in ("batch_size", "max_train_samples", "max_val_samples", "width", "lr_step", "threads"):
@@ -467,7 +497,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     non_negative = {"lr": args.lr, "weight_decay": args.weight_decay, "w_photo": args.w_photo,
                     "w_smooth": args.w_smooth, "jitter": args.jitter, "save_every_steps": args.save_every_steps,
-                    "vis_samples": args.vis_samples, "static_translation": args.static_translation}
+                    "vis_samples": args.vis_samples, "static_translation": args.static_translation,
+                    "static_parallax": args.static_parallax}
     if args.workers is not None:
         non_negative["workers"] = args.workers
     if args.start_epoch is not None:
@@ -486,3 +517,13 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--split channels must be >= 1, got {args.split}")
     if args.photo_scales is not None and min(args.photo_scales) < 1:
         raise ValueError(f"--photo-scales must be >= 1, got {args.photo_scales}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.min_depth < 0:
+        raise ValueError(f"--min-depth must be >= 0 (metres), got {args.min_depth}")
+    for name in ("jitter", "dropout", "val_fraction", "holdout_fraction"):
+        if not 0.0 <= getattr(args, name) < 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(args, name)}")
+    for name in ("lr_gamma", "vis_max_depth", "ply_max_depth"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")

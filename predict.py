@@ -62,7 +62,7 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
     """3 x 3 K: a 9-number file, a folder of ``<stem>.txt``, or a KITTI calib_cam_to_cam.txt."""
     from dataloaders.calibration import read_intrinsics
     from dataloaders.depth_io import read_intrinsics_txt
-    if path is None:
+    if path is None:  # run_predict skips the point cloud without --intrinsics
         raise InputError("--intrinsics is needed for the point cloud (a 9-number K file, a folder of "
                          "<name>.txt, or a KITTI calib_cam_to_cam.txt)")
     path = Path(path)
@@ -70,9 +70,16 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
         path = path / f"{stem}.txt"
     if not path.is_file():
         raise InputError(f"--intrinsics: {path} not found")
-    if "P_rect_" in path.read_text():
-        return read_intrinsics(path, camera)
-    return read_intrinsics_txt(path)
+    try:
+        K = read_intrinsics(path, camera) if "P_rect_" in path.read_text() else read_intrinsics_txt(path)
+    except UnicodeDecodeError:
+        raise InputError(f"--intrinsics {path}: not text (expected 9 numbers of K or a KITTI "
+                         "calib_cam_to_cam.txt)") from None
+    except (ValueError, OSError) as exc:  # the readers name the file
+        raise InputError(f"--intrinsics: {exc}") from None
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise InputError(f"--intrinsics {path}: K must be finite with fx, fy > 0, got {np.asarray(K).tolist()}")
+    return K
 
 
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
@@ -88,29 +95,64 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
     return predict_batch(net, batch, device).cpu().numpy()[0, 0]
 
 
+def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path) -> None:
+    """Read every input (image, sparse depth, K) and check that they agree and that --out is writable,
+    so that a bad file stops --predict before anything is written: InputError naming the file."""
+    from dataloaders.depth_io import read_depth_png, read_rgb
+    for stem, rgb_path, sparse_path in pairs:
+        try:
+            rgb = read_rgb(rgb_path) if rgb_path is not None else None
+        except (ValueError, OSError) as exc:  # the readers name the file
+            raise InputError(f"--rgb: {exc}") from None
+        try:
+            sparse = read_depth_png(sparse_path) if sparse_path is not None else None
+        except (ValueError, OSError) as exc:
+            raise InputError(f"--sparse: {exc}") from None
+        if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
+            raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
+                             f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
+        if args.intrinsics is not None:
+            read_predict_intrinsics(args.intrinsics, stem, args.camera)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+
+
 def run_predict(args: Namespace) -> int:
-    """Dense depth PNG, colourised PNG and coloured PLY point cloud per input."""
+    """Dense depth PNG, colourised PNG (with --color-bar: a labelled colour bar below it) and, with
+    --intrinsics, a coloured PLY point cloud per input."""
     from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     net, _ = load_model(args.predict, device)
     out = Path(args.out)
     pairs = pair_predict_inputs(args, net.modality)
+    check_predict_inputs(args, pairs, out)  # every input before the first output
+    if args.intrinsics is None:
+        print("no --intrinsics: writing the depth PNGs only, no .ply point clouds (for those give a 9-number K "
+              "file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
     for stem, rgb_path, sparse_path in pairs:
         rgb = read_rgb(rgb_path) if rgb_path is not None else None
         sparse = read_depth_png(sparse_path) if sparse_path is not None else None
         if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
-        K = read_predict_intrinsics(args.intrinsics, stem, args.camera)
+        K = None if args.intrinsics is None else read_predict_intrinsics(args.intrinsics, stem, args.camera)
         depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device)
         write_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = helper.colorize_depth(depth, max_depth, args.colormap)
-        helper.save_image(out / f"{stem}_depth_color.png", colour)
+        helper.save_image(out / f"{stem}_depth_color.png",
+                          helper.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
+        scale = f"colour 0-{max_depth:.3g} m, near = {args.colormap}'s hot end"
+        if K is None:
+            print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale})")
+            continue
         points, used = helper.backproject(depth, K, args.ply_max_depth)
         point_colours = (rgb if rgb is not None else colour)[used]
         helper.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
-        print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png, {stem}.ply ({len(points)} points)")
+        print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale}), {stem}.ply "
+              f"({len(points)} points)")
     return 0
 
 

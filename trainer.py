@@ -8,14 +8,21 @@ Resuming (``--resume RUN/last.pth``) continues in the checkpoint's run folder wi
 checkpoint's options (options given on the command line override them). A run stopped by
 Ctrl-C (or SIGTERM) mid-epoch saves ``last.pth`` at the next step boundary; resuming it continues
 the *same* epoch with exactly the samples that epoch had not yet seen (the sampling order is a
-function of --seed and the epoch). The epoch's train.csv row then averages the resumed part only.
-A run killed outright (SIGKILL, power loss) resumes from its last ``last.pth`` (written at each
-epoch end, and every --save-every-steps steps); rows logged after that checkpoint are dropped
-from the CSV logs, so no epoch appears twice.
+function of --seed and the epoch). The epoch's running means travel in the checkpoint
+(``EpochProgress``), so its train.csv row covers the whole epoch. A run killed outright (SIGKILL,
+power loss) resumes from its last ``last.pth`` (written when an epoch's training ends, before its
+validation, at each epoch end, and every --save-every-steps steps); rows logged after that
+checkpoint are dropped from the CSV logs and rebuilt, so no epoch appears twice or blank.
+
+Reliability (README "What survives what"): one process per run folder (``helper.RunLock``); a bad
+data file or another error between steps saves a resumable ``last.pth`` first (never one with
+non-finite weights); options given again on ``--resume`` (``--lr``, ``--weight-decay``,
+``--lr-step``, ``--lr-gamma``) take effect; a mid-epoch resume refuses a changed training set.
 """
 from __future__ import annotations
 
 import math
+import sys
 import time
 import warnings
 from argparse import Namespace
@@ -73,8 +80,76 @@ class RunningMeans:
         return {key: self.sums[key] / self.counts[key] for key in self.sums if self.counts[key]}
 
 
+class EpochProgress:
+    """What the train.csv row of the epoch under way is computed from: running means of the losses and
+    timings, samples and (static) nearby-frame pairs seen, train RMSE / MAE and seconds of training.
+
+    Saved in mid-epoch checkpoints (``state_dict``), so that a resumed epoch's row covers all of it.
+    """
+
+    def __init__(self):
+        self.means, self.n_samples, self.seconds = RunningMeans(), 0, 0.0
+        self.pair_counts = torch.zeros(2, dtype=torch.float64)  # static pairs, nearby-frame pairs
+        self.metrics = MetricAccumulator()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"sums": dict(self.means.sums), "counts": dict(self.means.counts), "n_samples": self.n_samples,
+                "seconds": self.seconds, "pair_counts": self.pair_counts.clone(),
+                "metrics": self.metrics.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.means.sums.update({k: float(v) for k, v in state["sums"].items()})
+        self.means.counts.update({k: int(v) for k, v in state["counts"].items()})
+        self.n_samples, self.seconds = int(state["n_samples"]), float(state["seconds"])
+        self.pair_counts = torch.as_tensor(state["pair_counts"], dtype=torch.float64).clone()
+        self.metrics.load_state_dict(state["metrics"])
+
+
 class NonFiniteLossError(RuntimeError):
     pass
+
+
+class NonFiniteWeightsError(RuntimeError):
+    """An optimiser step left non-finite weights (a corrupt optimiser state or a diverging run)."""
+
+
+class DataError(InputError):
+    """A training or validation sample could not be read (the message names the file)."""
+
+
+class ReadErrors:
+    """Iterates ``loader``; a sample that cannot be read (the readers' ValueError / OSError name the file)
+    becomes a one-line DataError "WHAT: message"."""
+
+    def __init__(self, loader, what: str):
+        self.loader, self.what = loader, what
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self):
+        iterator = iter(self.loader)
+        while True:
+            try:
+                batch = next(iterator)
+            except StopIteration:
+                return
+            except (ValueError, OSError) as exc:
+                raise DataError(f"{self.what}: {one_line(exc)}") from exc
+            yield batch
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` in one line; for an error re-raised from a DataLoader worker (whose message
+    is the worker's whole traceback) the original error's last line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if len(lines) > 1 and "DataLoader worker" in lines[0]:
+        last = lines[-1]
+        name, _, message = last.partition(": ")
+        return message if message and name.replace(".", "").replace("_", "").isalnum() else last
+    return lines[0]
 
 
 class Trainer:
@@ -103,6 +178,8 @@ class Trainer:
         self.epoch, self.batch_in_epoch, self.global_step = 0, 0, 0
         self.best: dict[str, Any] | None = None
         self.n_nonfinite = 0
+        self.progress = EpochProgress()  # of the epoch under way
+        self.run_lock: helper.RunLock | None = None  # a new run's folder (run_training locks a resumed one)
         self.stop: helper.GracefulInterrupt | None = None
         self.stop_now = False  # stop agreed by every process (set at step boundaries)
         self.vis_max_depth = args.vis_max_depth
@@ -186,6 +263,47 @@ class Trainer:
             helper.set_rng_state(state["rng"])
         else:  # one saved state cannot serve every rank: derive fresh, distinct seeds
             seed_everything(self.args.seed + self.ctx.rank + 1000003 * self.global_step)
+        if self.batch_in_epoch:
+            self._check_resumed_epoch(state)
+            if state.get("epoch_progress") and self.ctx.is_main:  # rank 0 logs the rows
+                self.progress.load_state_dict(state["epoch_progress"])
+        self._apply_optimiser_options()
+
+    def _check_resumed_epoch(self, state: Mapping[str, Any]) -> None:
+        """A mid-epoch resume skips the samples the epoch has seen: that needs the same training set and
+        batch size (InputError otherwise, before any training)."""
+        saved_n, saved_b = state.get("n_train_samples"), state.get("args", {}).get("batch_size")
+        now_n, now_b = len(self.train_set), self.args.batch_size
+        if (saved_n is None or saved_n == now_n) and (saved_b is None or saved_b == now_b):
+            return
+        raise InputError(
+            f"--resume {self.args.resume}: it stopped {self.batch_in_epoch} steps into epoch {self.epoch} with "
+            f"{saved_n} training samples in batches of {saved_b}, but now there are {now_n} in batches of {now_b} "
+            "(--max-train-samples, --batch-size or the training data changed), so the rest of that epoch would "
+            f"skip the wrong samples: resume with the same settings, or add --start-epoch {self.epoch} to "
+            "train that epoch again from its start")
+
+    def _apply_optimiser_options(self) -> None:
+        """Make the restored optimiser and scheduler follow --lr, --weight-decay, --lr-step and --lr-gamma
+        (the checkpoint's values unless given again), so that what args.json records is what trains:
+        lr = --lr x --lr-gamma ^ (epoch // --lr-step)."""
+        a, scheduler, groups = self.args, self.scheduler, self.optimizer.param_groups
+        wanted = (float(a.lr), float(a.weight_decay), int(a.lr_step), float(a.lr_gamma))
+        restored = (float(scheduler.base_lrs[0]), float(groups[0]["weight_decay"]), int(scheduler.step_size),
+                    float(scheduler.gamma))
+        if wanted == restored:
+            return
+        scheduler.step_size, scheduler.gamma = a.lr_step, a.lr_gamma
+        scheduler.base_lrs = [float(a.lr)] * len(groups)
+        lr_now = float(a.lr) * float(a.lr_gamma) ** (scheduler.last_epoch // a.lr_step)
+        for group in groups:
+            group["initial_lr"], group["lr"], group["weight_decay"] = float(a.lr), lr_now, float(a.weight_decay)
+        scheduler._last_lr = [lr_now] * len(groups)  # what get_last_lr() reports
+        if self.ctx.is_main:
+            print(f"resume: the optimiser follows the options (--lr {a.lr:g} --weight-decay {a.weight_decay:g} "
+                  f"--lr-step {a.lr_step} --lr-gamma {a.lr_gamma:g}; the checkpoint had --lr {restored[0]:g} "
+                  f"--weight-decay {restored[1]:g} --lr-step {restored[2]} --lr-gamma {restored[3]:g}): "
+                  f"lr {lr_now:g} at epoch {self.epoch}", flush=True)
 
     def _prepare_run_dir(self, resume_state: Mapping | None) -> Path | None:
         """The run folder (rank 0 only): the checkpoint's when resuming, else a new one with args.json."""
@@ -197,6 +315,7 @@ class Trainer:
         else:
             name = self.args.run_name or helper.run_folder_name(self.args)
             run_dir = helper.create_run_dir(self.args.result_dir, name)
+            self.run_lock = lock_run_folder(run_dir)
         helper.write_json(run_dir / "args.json", vars(self.args))
         helper.write_json(run_dir / "config.json", {
             "model": self.net_config(), "n_parameters": count_parameters(self.net),
@@ -237,7 +356,7 @@ class Trainer:
         with helper.GracefulInterrupt() as stop:
             self.stop = stop
             while self.epoch < self.args.epochs:
-                train_row = self.run_epoch()
+                train_row = self._run_epoch_or_save()
                 if self.stop_now and self.batch_in_epoch < self.n_batches_per_epoch:
                     self.save_last()
                     return self._report_interrupt()
@@ -247,20 +366,54 @@ class Trainer:
         self.writer.close()
         return 0
 
+    def _run_epoch_or_save(self) -> dict[str, Any]:
+        """``run_epoch``; on an error between steps (a bad sample, a crash) first save the position reached
+        in last.pth, unless the weights or optimiser state are non-finite or the disk refuses writes."""
+        try:
+            return self.run_epoch()
+        except Exception as exc:
+            saved = None
+            if not isinstance(exc, (helper.WriteError, NonFiniteLossError, NonFiniteWeightsError)):
+                saved = self.save_emergency()
+            where = (f"stopped at epoch {self.epoch}, {self.batch_in_epoch} steps into it; "
+                     + (f"saved {saved}" if saved else "last.pth is as it was"))
+            if isinstance(exc, DataError):
+                resume = saved or (self.run_dir / "last.pth" if self.run_dir else "RUN/last.pth")
+                raise DataError(f"{exc}; {where}: fix the file, then continue with --resume {resume} (or remove "
+                                f"it and add --start-epoch {self.epoch})") from None
+            if self.ctx.is_main and saved:
+                print(f"training failed ({type(exc).__name__}); {where}", file=sys.stderr, flush=True)
+            raise
+
+    def save_emergency(self) -> Path | None:
+        """last.pth at the current step boundary (rank 0), if every weight and optimiser state is finite.
+        Returns its path, or None when nothing was saved."""
+        if not self.ctx.is_main or self.run_dir is None:
+            return None
+        tensors = list(self.net.parameters()) + [value for state in self.optimizer.state.values()
+                                                 for value in state.values() if torch.is_tensor(value)]
+        if not helper.tensors_finite(tensors):
+            return None
+        try:
+            self.save_last()
+        except helper.WriteError:
+            return None
+        return self.run_dir / "last.pth"
+
     def run_epoch(self) -> dict[str, Any]:
         """One pass over the training set from ``batch_in_epoch`` on. Returns its train.csv row."""
         from tqdm import tqdm
         self.model.train()
         self.sampler.set_epoch(self.epoch)
         self.sampler.skip_first(self.batch_in_epoch * self.args.batch_size)
-        means, n_samples = RunningMeans(), 0
-        pair_counts = torch.zeros(2, dtype=torch.float64)  # static pairs, nearby-frame pairs
-        train_metrics = MetricAccumulator()
-        t_start = time.perf_counter()
+        if self.batch_in_epoch == 0:
+            self.progress = EpochProgress()
+        progress = self.progress  # restored from the checkpoint when resuming mid-epoch
+        t_start, seconds_before = time.perf_counter(), progress.seconds
         bar = tqdm(self.train_loader, desc=f"epoch {self.epoch}", dynamic_ncols=True,
                    disable=self.args.no_progress or not self.ctx.is_main)
         t_ready = time.perf_counter()
-        for index, batch in enumerate(bar):
+        for index, batch in enumerate(ReadErrors(bar, "training sample")):
             t_data = time.perf_counter() - t_ready
             batch = to_device(batch, self.device, self.args.channels_last, non_blocking=self.args.pin_memory)
             pred, total, parts = self.process_batch(batch)
@@ -268,27 +421,30 @@ class Trainer:
             t_compute = time.perf_counter() - t_ready - t_data
             self.batch_in_epoch += 1
             self.global_step += 1
-            n_samples += len(batch["name"])
-            pair_counts += count_static_pairs(batch)
+            progress.n_samples += len(batch["name"])
+            progress.pair_counts += count_static_pairs(batch)
             if stepped:
-                means.update({**parts, "time_data": t_data, "time_compute": t_compute})
+                progress.means.update({**parts, "time_data": t_data, "time_compute": t_compute})
                 if "gt" in batch:
-                    train_metrics.add(pred.detach().float(), batch["gt"])
-            self.log_step(bar, batch, pred, parts, t_data, t_compute, first=index == 0, pair_counts=pair_counts)
+                    progress.metrics.add(pred.detach().float(), batch["gt"])
+            progress.seconds = seconds_before + time.perf_counter() - t_start
+            self.log_step(bar, batch, pred, parts, t_data, t_compute, first=index == 0,
+                          pair_counts=progress.pair_counts)
             if self.args.save_every_steps and self.global_step % self.args.save_every_steps == 0:
                 self.save_last()
             if self.stop_now:
                 break
             t_ready = time.perf_counter()
         bar.close()
-        elapsed = time.perf_counter() - t_start
+        progress.seconds = seconds_before + time.perf_counter() - t_start
         row = {"epoch": self.epoch, "step": self.global_step, "lr": self.optimizer.param_groups[0]["lr"],
-               "n_steps": self.batch_in_epoch, **means.means(),
-               "samples_per_s": n_samples * self.ctx.world_size / max(elapsed, 1e-9), "time_epoch": elapsed}
-        if train_metrics.count:
-            row.update({key: value for key, value in train_metrics.mean().items() if key in ("rmse", "mae")})
+               "n_steps": self.batch_in_epoch, **progress.means.means(),
+               "samples_per_s": progress.n_samples * self.ctx.world_size / max(progress.seconds, 1e-9),
+               "time_epoch": progress.seconds}
+        if progress.metrics.count:
+            row.update({key: value for key, value in progress.metrics.mean().items() if key in ("rmse", "mae")})
         if self.train_set.config.with_near:
-            n_static, n_pairs = self.reduce_counts(pair_counts)
+            n_static, n_pairs = self.reduce_counts(progress.pair_counts)
             row.update({"static_pairs": int(n_static), "n_pairs": int(n_pairs)})
         return row
 
@@ -342,6 +498,10 @@ class Trainer:
         else:
             total.backward()
             self.optimizer.step()
+        if not helper.tensors_finite(self.net.parameters()):
+            raise NonFiniteWeightsError(
+                f"the weights became non-finite in the step at epoch {self.epoch}, step {self.global_step} (a "
+                "corrupt optimiser state or a diverging run): stopped without saving; last.pth is as it was")
         return True
 
     def log_step(self, bar, batch: Mapping[str, Any], pred: torch.Tensor, parts: Mapping[str, float],
@@ -387,8 +547,15 @@ class Trainer:
         if self.ctx.is_main:
             self.train_log.append(train_row)
             self.writer.scalars("epoch_train", train_row, self.epoch)
-            val_row = self.validate()
-        self.scheduler.step()
+            self.save_last()  # the trained epoch survives its validation (a kill, a bad file); resuming re-validates
+            try:
+                val_row = self.validate()
+            except DataError as exc:
+                raise DataError(f"{exc}; the training of epoch {self.epoch} is saved in {self.run_dir / 'last.pth'}: "
+                                f"fix the file, then continue with --resume {self.run_dir / 'last.pth'}") from None
+        with warnings.catch_warnings():  # a run resumed after the epoch's last step made no optimiser step here
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)` before")
+            self.scheduler.step()
         completed = self.epoch
         self.epoch, self.batch_in_epoch = self.epoch + 1, 0
         if self.ctx.is_main:
@@ -415,8 +582,9 @@ class Trainer:
         """Metrics on the validation set (rank 0), the comparison image, TensorBoard. Returns the val.csv row."""
         t_start = time.perf_counter()
         self.net.eval()
-        results = evaluate_loader(self.net, self.val_loader, self.device, amp_dtype=self.amp_dtype,
-                                  channels_last=self.args.channels_last, progress=not self.args.no_progress)
+        results = evaluate_loader(self.net, ReadErrors(self.val_loader, "validation sample"), self.device,
+                                  amp_dtype=self.amp_dtype, channels_last=self.args.channels_last,
+                                  progress=not self.args.no_progress)
         row = {"epoch": self.epoch, "step": self.global_step, "gt_kind": self.val_set.gt_kind,
                **flatten_results(results["model"]), "time_val": time.perf_counter() - t_start}
         self.writer.scalars("val", {k: v for k, v in row.items() if k not in ("epoch", "step")}, self.epoch)
@@ -440,7 +608,10 @@ class Trainer:
             self.vis_max_depth = scale_max_depth(gt if gt is not None else batch["d"])
         rows = [{"rgb": batch["rgb"][i], "d": batch["d"][i], "pred": pred[i],
                  "gt": None if gt is None else gt[i]} for i in range(n_vis)]
-        grid = helper.comparison_grid(rows, self.vis_max_depth, self.args.colormap)
+        gt_column = ("dense GT (synthetic)" if "gt_dense" in batch else
+                     self.val_gt_title() + " (scored)" if gt is not None else "no GT")
+        grid = helper.comparison_grid(rows, self.vis_max_depth, self.args.colormap,
+                                      titles=(*helper.GRID_TITLES[:3], gt_column))
         helper.save_image(self.run_dir / "images" / f"epoch_{self.epoch:03d}.png", grid)
         self.writer.image("val/comparison", grid, self.epoch)
 
@@ -457,6 +628,8 @@ class Trainer:
             "metrics": helper.to_jsonable(dict(metrics or {})), "world_size": self.ctx.world_size,
             "vis_max_depth": self.vis_max_depth, "torch_version": str(torch.__version__),
             "gt_kind": self.val_set.gt_kind if self.val_set is not None else None,
+            "epoch_progress": self.progress.state_dict() if self.batch_in_epoch else None,
+            "n_train_samples": len(self.train_set),
         }
 
     def save_last(self) -> None:
@@ -521,14 +694,54 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
             raise InputError(f"--resume: {exc}") from None
         args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
     ctx = helper.init_distributed(args.cpu)
+    locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     try:
-        trainer = Trainer(args, ctx, resume_state, init_state)
-        code = trainer.train()
+        try:
+            check_sync_bn(args, ctx, options.explicit_options(argv))
+            if ctx.is_main:  # before any data work: a second --resume of the run, a read-only folder stop here
+                if args.resume:
+                    locks.append(lock_run_folder(Path(args.resume).resolve().parent))
+                helper.check_writable(Path(args.resume).resolve().parent if args.resume else args.result_dir)
+            trainer = Trainer(args, ctx, resume_state, init_state)
+            locks.append(trainer.run_lock)
+            code = trainer.train()
+        except (NonFiniteLossError, NonFiniteWeightsError) as exc:
+            print(f"main.py: error: {exc}", file=sys.stderr, flush=True)
+            return 1
+        finally:
+            helper.shutdown_distributed()
+        if code == 0 and args.final_eval and ctx.is_main:
+            code = run_final_evaluation(trainer.run_dir / "best.pth", args)
+        return code
     finally:
-        helper.shutdown_distributed()
-    if code == 0 and args.final_eval and ctx.is_main:
-        code = run_final_evaluation(trainer.run_dir / "best.pth", args)
-    return code
+        for lock in locks:
+            if lock is not None:
+                lock.release()
+
+
+def lock_run_folder(run_dir: Path) -> helper.RunLock:
+    """The run folder's lock; InputError naming the process that holds it."""
+    try:
+        return helper.RunLock(run_dir)
+    except helper.RunFolderBusy as exc:
+        raise InputError(str(exc)) from None
+
+
+def check_sync_bn(args: Namespace, ctx: helper.DistContext, explicit: set[str]) -> None:
+    """--sync-bn needs several processes (torchrun) on CUDA: refused otherwise when given on the command
+    line; inherited from a resumed run's options, it is switched off with a warning (and so recorded)."""
+    if not args.sync_bn:
+        return
+    if not ctx.distributed:
+        problem = "synchronises BatchNorm across the processes of torchrun, and this is a single process"
+    elif ctx.device.type != "cuda":
+        problem = "needs CUDA (PyTorch's SyncBatchNorm is GPU-only)"
+    else:
+        return
+    if "sync_bn" in explicit:
+        raise InputError(f"--sync-bn {problem}: omit it")
+    warnings.warn(f"--sync-bn of the resumed run {problem}: off for this run")
+    args.sync_bn = False
 
 
 def run_final_evaluation(checkpoint: Path, train_args: Namespace) -> int:

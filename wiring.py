@@ -64,12 +64,14 @@ def resolve_data_folder(args: Namespace, ctx: helper.DistContext | None = None) 
     if args.data_layout != "kitti":
         raise InputError(f"--data-layout {args.data_layout} needs --data-folder (the embedded synthetic set "
                          "is in the kitti layout)")
-    from synthetic import ensure_synthetic_dataset
+    from synthetic import ensure_synthetic_dataset, synthetic_dataset_status
     main_process = ctx is None or ctx.is_main
     if main_process:
-        print(f"no --data-folder: using the embedded synthetic KITTI set in {args.cache_dir} "
-              "(generated on first use)", flush=True)
-        root = ensure_synthetic_dataset(args.cache_dir)
+        folder, ready = synthetic_dataset_status(args.cache_dir)
+        print(f"no --data-folder: the embedded synthetic KITTI set, {folder}: "
+              + ("reusing it (generated earlier)" if ready else
+                 "generating it now (once; about 1-2 minutes on 2 cores)"), flush=True)
+        root = ensure_synthetic_dataset(args.cache_dir, progress=not ready and not getattr(args, "no_progress", False))
     if ctx is not None:
         helper.barrier(ctx)  # the other processes reuse what rank 0 generated
     if not main_process:
@@ -112,7 +114,7 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path)
     values = dict(modality=modality, raw_root=None if args.raw_folder is None else str(args.raw_folder),
                   hflip=not args.no_hflip, jitter=args.jitter, with_near=photo, near_window=args.near_window,
                   n_near=2 if args.photo_min_reproj else 1, static_translation_m=args.static_translation,
-                  pose_method=args.pose_method, seed=args.seed,
+                  static_parallax_px=args.static_parallax, pose_method=args.pose_method, seed=args.seed,
                   pose_cache_dir=pose_cache_dir(args, data_folder) if photo else None,
                   require_gt=(args.train_mode.startswith("dense") if train else split != "test_completion"),
                   max_samples=args.max_train_samples if train else args.max_val_samples,
@@ -129,6 +131,7 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path)
     proj_dir = projection_cache_dir(args, data_folder) if args.data_layout == "kitti_raw" else None
     return SequenceConfig(**values, drives=None if args.drives is None else tuple(args.drives),
                           val_fraction=args.val_fraction, holdout_fraction=args.holdout_fraction,
+                          val_guard=not args.no_val_guard,
                           projection_cache_dir=None if proj_dir is None else str(proj_dir))
 
 
@@ -142,7 +145,25 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path)
     try:
         return build_layout_dataset(args.data_layout, data_folder, split, config)
     except (FileNotFoundError, PermissionError) as exc:
-        raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {exc}") from None
+        message = str(exc)
+        for setting, flag in CONFIG_FLAGS.items():  # the loaders name their settings; the user knows the flags
+            message = message.replace(setting, flag)
+        hint = "" if "--drives" in message else LAYOUT_HINTS[args.data_layout]  # a drive list is not a layout
+        raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {message}{hint}") from None
+
+
+CONFIG_FLAGS = {"LoaderConfig.raw_root": "--raw-folder", "SequenceConfig.drives": "--drives",
+                "LoaderConfig.cameras": "--cameras", "SequenceConfig.cameras": "--cameras"}
+LAYOUT_HINTS = {
+    "kitti": ("; --data-layout kitti is the official depth-completion layout (data_depth_velodyne/, "
+              "kitti_raw/ or --raw-folder, docs/conventions.md); raw drives as downloaded: --data-layout "
+              "kitti_raw; your own recordings: --data-layout folder"),
+    "kitti_raw": ("; --data-layout kitti_raw reads raw drives as downloaded (<date>/<drive>/image_0X/data, "
+                  "velodyne_points/data); the official layout: --data-layout kitti; your own recordings: "
+                  "--data-layout folder"),
+    "folder": ("; --data-layout folder reads images/, sparse_depth/ and intrinsics.txt; KITTI data: "
+               "--data-layout kitti or kitti_raw"),
+}
 
 
 def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:

@@ -11,7 +11,10 @@ from typing import Any
 
 TARGET_HW = (352, 1216)
 TARGETS = {"fp32_forward_peak_fraction": 0.70, "fp32_train_peak_fraction": 0.60,
-           "amp_forward_speedup": 3.0, "amp_train_speedup": 2.0, "pose_cache_epoch2_speedup": 5.0}
+           "amp_forward_speedup": 3.0, "amp_train_speedup": 2.0, "pose_cache_epoch2_speedup": 5.0,
+           "feature_reuse_speedup_per_core": 2.5, "table_sample_load_s": 0.1, "kitti_precompute_hours_16_cores": 2.0,
+           "table_poses_identical_fraction": 1.0}
+UPPER_BOUNDS = {"table_sample_load_s", "kitti_precompute_hours_16_cores"}  # met when value <= threshold
 
 
 def _best_amp(rows: dict[str, dict], amp: str) -> tuple[str | None, float | None]:
@@ -32,8 +35,10 @@ def evaluate_targets(results: dict[str, Any], image_hw: tuple[int, int]) -> list
 
     def add(name: str, value: float | None, detail: str) -> None:
         if value is not None and not math.isnan(value):
+            upper = name in UPPER_BOUNDS
             rows.append({"target": name, "value": value, "threshold": TARGETS[name],
-                         "met": value >= TARGETS[name], "detail": detail})
+                         "met": value <= TARGETS[name] if upper else value >= TARGETS[name],
+                         "direction": "<=" if upper else ">=", "detail": detail})
 
     model = results.get("model", {})
     for mode, name in (("infer", "fp32_forward_peak_fraction"), ("train", "fp32_train_peak_fraction")):
@@ -48,6 +53,24 @@ def evaluate_targets(results: dict[str, Any], image_hw: tuple[int, int]) -> list
     add("pose_cache_epoch2_speedup", loader.get("speedup_epoch2_vs_cold"),
         f"second epoch vs cold first epoch (replaying epoch 1's draws: "
         f"{loader.get('speedup_warm_replay_vs_cold', math.nan):.2f}x)")
+    poses = results.get("poses", {})
+    sift = poses.get("sift", {})
+    if sift:
+        add("feature_reuse_speedup_per_core", sift["speedup_per_core"],
+            f"SIFT at {sift['image_hw'][0]} x {sift['image_hw'][1]}, CPU s per pair per-pair path / per-frame "
+            f"features (wall {sift['speedup_wall']:.2f}x), {sift['n_pairs']} pairs of --pose-drive")
+        add("table_poses_identical_fraction", sift.get("table_identical_fraction"),
+            f"poses read back from the pose table equal to the per-pair estimates, {sift['n_pairs']} pairs")
+    table = poses.get("loader", {}).get("with_table")
+    if table:
+        add("table_sample_load_s", table["mean_s"], f"mean wall s per sparse+photo sample, one loader worker, "
+            f"{table['image_hw'][0]} x {table['image_hw'][1]} (median {table['median_s']:.3f} s, CPU "
+            f"{table.get('cpu_mean_s', math.nan):.3f} s)")
+    estimate = poses.get("kitti_estimate")
+    if estimate:
+        add("kitti_precompute_hours_16_cores", estimate["hours"],
+            f"{estimate['pairs']} pairs x this run's per-frame CPU s per pair / {estimate['cores']} cores "
+            f"(by this loaded machine's wall time {estimate['hours_by_wall']:.2f} h)")
     return rows
 
 
@@ -135,8 +158,63 @@ def format_table(results: dict[str, Any]) -> str:
                      f"after the first step ({row['first_step_s']:.1f} s), data wait "
                      f"{row['data_wait_fraction']:.0%}, peak {row['peak_mem_mib']:.0f} MiB, "
                      f"last loss {row['loss']:.3g}, images {row['image_hw']}")
+        if "error" not in row and "data_per_step" in row:
+            lines.append(f"  {row.get('train_mode', 'dense')}, {row.get('workers')} workers: per step data "
+                         f"{row['data_per_step']['median_s']:.3f} s, compute {row['compute_per_step']['median_s']:.3f} s "
+                         f"(medians; means {row['data_per_step']['mean_s']:.3f} / {row['compute_per_step']['mean_s']:.3f} s)")
+    if "poses" in results:
+        lines += ["", f"poses ({results['poses'].get('drive', '')}):"] + _pose_lines(results["poses"])
     if results.get("targets"):
         lines += ["", "targets:"]
-        lines += [f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<28} {t['value']:.3g} (>= {t['threshold']:g}; "
+        lines += [f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<28} {t['value']:.3g} ({t.get('direction', '>=')} "
+                  f"{t['threshold']:g}; "
                   f"{t['detail']})" for t in results["targets"]]
     return "\n".join(lines)
+
+
+def _pose_lines(poses: dict[str, Any]) -> list[str]:
+    """The poses section: feature reuse, table identity, loader with / without tables, estimate, accuracy."""
+    lines = []
+    for method in ("sift", "orb"):
+        row = poses.get(method)
+        if not row:
+            continue
+        pair, frame = row["per_pair"], row["per_frame"]
+        lines.append(f"  {method} at {row['image_hw'][0]} x {row['image_hw'][1]}, {row['n_pairs']} pairs of "
+                     f"{row['n_frames']} frames, one process, one OpenCV thread:")
+        lines.append(f"    per-pair path   {pair['pairs_per_cpu_s']:6.2f} pairs per CPU s ({pair['cpu_s_per_pair']:.3f} "
+                     f"CPU s, {pair['wall_s_per_pair']:.3f} wall s per pair)")
+        lines.append(f"    per-frame reuse {frame['pairs_per_cpu_s']:6.2f} pairs per CPU s ({frame['cpu_s_per_pair']:.3f} "
+                     f"CPU s, {frame['wall_s_per_pair']:.3f} wall s per pair; {frame['detections_per_pair']:.2f} "
+                     f"detections per pair)")
+        lines.append(f"    speed-up per core x{row['speedup_per_core']:.2f} (wall x{row['speedup_wall']:.2f}); identical "
+                     f"poses {row['identical_fraction']:.0%}"
+                     + (f", read back from the table {row['table_identical_fraction']:.0%}"
+                        if "table_identical_fraction" in row else "") + f"; success {row['success_rate']:.0%}")
+    loader = poses.get("loader", {})
+    for name in ("with_table", "without_table", "per_pair_cache"):
+        if name in loader:
+            row = loader[name]
+            lines.append(f"  loader {name:<14} {row['samples_per_s']:7.2f} samples/s per worker (mean "
+                         f"{row['mean_s']:.3f} s, median {row['median_s']:.3f} s, max {row['max_s']:.3f} s, CPU "
+                         f"{row['cpu_mean_s']:.3f} s per sample, {row['n_samples']} samples at "
+                         f"{row['image_hw'][0]} x {row['image_hw'][1]})")
+    estimate = poses.get("kitti_estimate")
+    if estimate:
+        lines.append(f"  KITTI train split ({estimate['frames']} frames x {estimate['near_frames']}): "
+                     f"{estimate['hours']:.2f} h on {estimate['cores']} cores with the tables' per-frame reuse "
+                     f"({estimate['hours_by_wall']:.2f} h by this run's wall time; per-pair path "
+                     f"{estimate['hours_per_pair_path']:.2f} h)")
+    for method, drives in poses.get("accuracy", {}).items():
+        if method == "skipped":
+            lines.append(f"  accuracy: skipped ({drives})")
+            continue
+        for drive, row in drives.items():
+            if drive == "seconds":
+                continue
+            for ref in ("oxts_velocity", "oxts_gps"):
+                r = row[ref]
+                lines.append(f"  {method} vs {ref:<13} {drive}: {row['n_pairs']} pairs, success {r['success_rate']:.0%}, "
+                             f"median rotation {r['median_rot_err_deg']:.3f} deg, translation "
+                             f"{100 * r['median_trans_err_rel']:.2f} %")
+    return lines

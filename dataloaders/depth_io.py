@@ -89,6 +89,8 @@ def read_intrinsics_txt(path: str | os.PathLike) -> np.ndarray:
     if values.size != 9:
         raise ValueError(f"{path}: intrinsics must be 9 numbers (3 x 3 K), found {values.size}")
     K = values.reshape(3, 3)
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{path}: intrinsics must be finite numbers, got {K.tolist()}")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
         raise ValueError(f"{path}: not a valid intrinsics matrix: {K.tolist()}")
     return K
@@ -97,13 +99,30 @@ def read_intrinsics_txt(path: str | os.PathLike) -> np.ndarray:
 def write_intrinsics_txt(path: str | os.PathLike, K: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(" ".join(f"{v:.6e}" for v in np.asarray(K, dtype=np.float64).reshape(9)) + "\n")
-    os.replace(tmp, path)
+    tmp = unique_temp_path(path, ".tmp")
+    try:
+        tmp.write_text(" ".join(f"{v:.6e}" for v in np.asarray(K, dtype=np.float64).reshape(9)) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def unique_temp_path(path: Path, suffix: str) -> Path:
+    """A temporary name next to ``path`` that no other writer uses: ``.NAME.<pid>.<random><suffix>``
+    (hidden; ``suffix`` keeps the extension OpenCV picks the format by)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}{suffix}")
 
 
 def _atomic_imwrite(path: Path, image: np.ndarray) -> None:
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"cannot write image: {path}")
-    os.replace(tmp, path)
+    """cv2.imwrite to a unique temporary file, then rename onto ``path`` (concurrent writers never meet)."""
+    tmp = unique_temp_path(path, ".tmp" + path.suffix)
+    try:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"cannot write image: {path}")
+        os.replace(tmp, path)
+    except cv2.error as exc:
+        raise OSError(f"cannot write image: {path}: {exc}") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -41,7 +41,9 @@ GREY_MODALITIES = ("g", "gd")
 POSE_METHODS = ("sift", "orb")
 SELECTION_DIR = Path("depth_selection") / "val_selection_cropped"
 TEST_DIR = Path("depth_selection") / "test_depth_completion_anonymous"
-STATIC_TRANSLATION_M = 0.1  # the reference's threshold: a smaller PnP translation means the car stood still
+STATIC_TRANSLATION_M = 0.0  # PnP translation (m) below which a pair is static; the reference's rule is 0.1
+REFERENCE_STATIC_TRANSLATION_M = 0.1  # the reference implementation's threshold (--static-translation 0.1)
+STATIC_PARALLAX_PX = 1.0  # median image motion (pixels) of the LiDAR points below which a pair is static
 _SELECTION_NAME = re.compile(r"^(?P<drive>.+_sync)_velodyne_raw_(?P<frame>\d{10})_(?P<camera>image_0\d)$")
 
 
@@ -63,9 +65,15 @@ class LoaderConfig:
             ``rgb_near`` / ``pose`` is frame t - k, ``rgb_near2`` / ``pose2`` frame t + k (each the
             closest present frame of its side; at a sequence end both come from the one side that
             has frames, and a sample with a single neighbour gets ``pose_valid2`` False).
-        static_translation_m: a PnP pose whose translation is shorter (metres) marks a static pair
-            (the car stood still; no parallax to learn from): ``pose_valid`` False, ``rgb_near`` =
-            ``rgb``, ``pose`` = identity and ``pose_static`` True. 0 disables the check.
+        static_parallax_px: a PnP pose whose translation moves the current frame's LiDAR points by
+            less than this median number of pixels (``translation_parallax_px``, full-size image)
+            marks a static pair (the car stood still, or moved too little for its distance to the
+            scene: no parallax to learn depth from): ``pose_valid`` False, ``rgb_near`` = ``rgb``,
+            ``pose`` = identity and ``pose_static`` True. 0 disables the check. Relative to the scene,
+            unlike a translation threshold: 9 cm per frame towards a car 6.5 m ahead moves its points
+            by ~4 px.
+        static_translation_m: also a static pair when the PnP translation is shorter (metres); 0 (the
+            default) disables it, 0.1 is the reference implementation's rule.
         pose_method: PnP feature type, 'sift' or 'orb'.
         pose_cache_dir: folder of the PnP pose cache; None = no cache.
         require_gt: list only samples with semi-dense GT and return ``gt``; False lists from
@@ -92,6 +100,7 @@ class LoaderConfig:
     near_window: int = 3
     n_near: int = 1
     static_translation_m: float = STATIC_TRANSLATION_M
+    static_parallax_px: float = STATIC_PARALLAX_PX
     pose_method: str = "sift"
     pose_cache_dir: str | None = None
     require_gt: bool = True
@@ -124,6 +133,8 @@ class LoaderConfig:
             raise ValueError(f"LoaderConfig.n_near must be 1 or 2, got {self.n_near}")
         if not self.static_translation_m >= 0:
             raise ValueError(f"LoaderConfig.static_translation_m must be >= 0, got {self.static_translation_m}")
+        if not self.static_parallax_px >= 0:
+            raise ValueError(f"LoaderConfig.static_parallax_px must be >= 0, got {self.static_parallax_px}")
         if not 0.0 <= self.jitter < 1.0:
             raise ValueError(f"LoaderConfig.jitter must be in [0, 1), got {self.jitter}")
         if self.max_samples is not None and self.max_samples < 1:
@@ -210,7 +221,8 @@ class RawTree:
 
     def __init__(self, raw_root: Path):
         if not raw_root.is_dir():
-            raise FileNotFoundError(f"KITTI raw tree not found: {raw_root} (set LoaderConfig.raw_root)")
+            raise FileNotFoundError(f"KITTI raw tree (RGB images and calibration) not found: {raw_root} "
+                                    "(LoaderConfig.raw_root)")
         self.raw_root = raw_root
         self._K: dict[tuple[str, str], np.ndarray] = {}
         self._frames: dict[tuple[str, str], dict[int, Path]] = {}
@@ -396,12 +408,44 @@ class NearFrame:
         rgb: H x W x 3 image (the current image when ``valid`` is False).
         pose: 4 x 4 ``T_{cur->near}`` (metres); identity when ``valid`` is False.
         valid: PnP succeeded and the pair is not static.
-        static: PnP succeeded but the translation is below ``LoaderConfig.static_translation_m``.
+        static: PnP succeeded but the pair is static (``LoaderConfig.static_parallax_px`` /
+            ``static_translation_m``).
     """
     rgb: np.ndarray
     pose: np.ndarray
     valid: bool
     static: bool = False
+
+
+def translation_parallax_px(depth: np.ndarray, K: np.ndarray, translation: np.ndarray) -> float:
+    """Median image motion (pixels) that a camera translation alone causes at the points of a depth map.
+
+    Rotation moves every pixel independently of its depth, so only the translation's share of the
+    motion carries depth information (parallax).
+
+    Args:
+        depth: H x W metres of the current frame (0 = no point), e.g. its LiDAR.
+        K: 3 x 3 intrinsics of that image.
+        translation: 3-vector ``t`` of ``T_{cur->near}`` (metres): a point ``X`` of the current frame
+            is seen at ``X + t`` (rotation left out).
+    Returns:
+        the median over the points of ``|project(X + t) - project(X)|`` (a point carried behind the
+        camera counts as infinite motion); 0 without points.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
+    if v.size == 0:
+        return 0.0
+    K = np.asarray(K, dtype=np.float64)
+    z = depth[v, u]
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    tx, ty, tz = (float(c) for c in np.asarray(translation, dtype=np.float64).reshape(3))
+    z_near = z + tz
+    ahead = z_near > 1e-3
+    z_safe = np.where(ahead, z_near, 1.0)
+    du = K[0, 0] * (x + tx) / z_safe + K[0, 2] - u
+    dv = K[1, 1] * (y + ty) / z_safe + K[1, 2] - v
+    return float(np.median(np.where(ahead, np.hypot(du, dv), np.inf)))
 
 
 def _closest(frames: list[int], target: int, frame: int) -> int | None:
@@ -464,6 +508,7 @@ class FrameDataset(Dataset):
         self.epoch = 0
         self._pose_estimator = pose_estimator
         self._pose_cache = None
+        self._pose_tables = None  # dataloaders.pose_table.PoseTables, built on first use
         self._sparsify = parse_sparsify(config.sparsify)
         self._lidar_calib: dict[tuple[str, str], np.ndarray | None] = {}
         self.n_beams_total = config.n_beams_total or len(HDL64E_ELEVATIONS_DEG)
@@ -610,18 +655,30 @@ class FrameDataset(Dataset):
         pose = np.asarray(result.T, dtype=np.float64) if result.success else None
         if pose is None or pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             return NearFrame(arrays["rgb"].copy(), np.eye(4), False)
-        if float(np.linalg.norm(pose[:3, 3])) < self.config.static_translation_m:
+        if self.is_static_pair(pose, arrays["d"], K):
             return NearFrame(arrays["rgb"].copy(), np.eye(4), False, static=True)
         return NearFrame(rgb_near, pose, True)
 
+    def is_static_pair(self, pose: np.ndarray, d: np.ndarray, K: np.ndarray) -> bool:
+        """Whether a PnP pose ``T_{cur->near}`` (4 x 4) makes a static pair, for the current frame's
+        full-size LiDAR ``d`` (H x W metres) and K: too little parallax, or (when set) too short a translation."""
+        t = np.asarray(pose, dtype=np.float64)[:3, 3]
+        if float(np.linalg.norm(t)) < self.config.static_translation_m:
+            return True
+        return (self.config.static_parallax_px > 0
+                and translation_parallax_px(d, K, t) < self.config.static_parallax_px)
+
     def _relative_pose(self, record: SampleRecord, near_frame: int, rgb: np.ndarray, d: np.ndarray,
                        rgb_near: np.ndarray, K: np.ndarray):
-        """PnP pose of the uncropped, unflipped pair, through the pose cache when configured."""
+        """PnP pose of the uncropped, unflipped pair: from the precomputed pose table of its drive and
+        camera (``dataloaders/pose_table.py``), else the per-pair pose cache, else PnP now (cached)."""
         cache, key = self._get_pose_cache(), None
         if cache is not None:
-            key = self._pose_key(cache, record, near_frame)
-            if self._sparsify is not None:  # poses from thinned LiDAR are other poses
-                key = f"{key}__{self._sparsify.tag}"
+            key = self.pair_key(record, near_frame)
+            tables = self._get_pose_tables()
+            tabled = None if tables is None else tables.lookup(record.drive, record.camera, key)
+            if tabled is not None:
+                return tabled
             cached = cache.get(key)
             if cached is not None:
                 return cached
@@ -633,6 +690,27 @@ class FrameDataset(Dataset):
     def _pose_key(self, cache, record: SampleRecord, near_frame: int) -> str:
         """Pose-cache key of the pair (record, near_frame)."""
         return cache.make_key(record.drive, record.camera, record.frame, near_frame, self.config.pose_method)
+
+    def pair_key(self, record: SampleRecord, near_frame: int) -> str:
+        """Key of the pair (record, near_frame) in the pose cache and the pose tables."""
+        from dataloaders.pose_estimator import PoseCache
+        key = self._pose_key(PoseCache, record, near_frame)
+        return key if self._sparsify is None else f"{key}__{self._sparsify.tag}"  # thinned LiDAR: other poses
+
+    def _get_pose_tables(self):
+        """The precomputed pose tables under the pose cache folder (None without a cache folder, or
+        with an estimator that is not a ``PoseEstimator``: the tables hold PoseEstimator poses)."""
+        if self.config.pose_cache_dir is None:
+            return None
+        if self._pose_tables is None:
+            estimator = self._get_pose_estimator()
+            if not hasattr(estimator, "settings"):
+                return None
+            from dataloaders.pose_table import PoseTables
+            self._pose_tables = PoseTables(self.config.pose_cache_dir, self.config.pose_method,
+                                           None if self._sparsify is None else self._sparsify.tag,
+                                           estimator.settings())
+        return self._pose_tables
 
     def _get_pose_estimator(self):
         if self._pose_estimator is None:

@@ -31,13 +31,15 @@ import os
 import re
 import tempfile
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 METHODS = ("sift", "orb")
+SETTING_NAMES = ("method", "ratio", "min_inliers", "min_matches", "ransac_px", "max_translation", "max_rotation_deg",
+                 "n_features", "depth_kernel", "max_depth_spread", "ransac_iterations", "confidence", "refine")
 _SAFE_KEY = re.compile(r"^[A-Za-z0-9._-]+$")
 
 
@@ -57,6 +59,37 @@ class PoseResult:
     n_matches: int = 0
     n_inliers: int = 0
     reason: str = ""
+
+
+@dataclass
+class FrameFeatures:
+    """Keypoints of one image (``PoseEstimator.frame_features``), reusable for all of its pairs.
+
+    Attributes:
+        pixels: n x 2 float64 keypoint positions (u, v; pixel-centre convention).
+        descriptors: n x D descriptors (None when nothing was detected).
+        image_hw: (H, W) of the image.
+        K: 3 x 3 intrinsics, points, lifted_descriptors: only for a current frame (given its depth):
+            the keypoints that found a LiDAR depth as N x 3 camera points (metres) and their N x D
+            descriptors; None for a frame used only as a nearby frame.
+    """
+    pixels: np.ndarray
+    descriptors: np.ndarray | None
+    image_hw: tuple[int, int]
+    K: np.ndarray | None = None
+    points: np.ndarray | None = None
+    lifted_descriptors: np.ndarray | None = None
+
+
+def _checked_depth(depth: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], depth_name: str,
+                   image_name: str) -> np.ndarray:
+    """``depth`` as float32 after checking it matches the image size and that K is 3 x 3."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.shape != tuple(image_hw):
+        raise ValueError(f"{depth_name} is {depth.shape}, {image_name} is {tuple(image_hw)}: sizes must match")
+    if np.asarray(K).shape != (3, 3):
+        raise ValueError(f"K must be 3 x 3, got shape {np.asarray(K).shape}")
+    return depth
 
 
 def failed_result(reason: str, n_matches: int = 0, n_inliers: int = 0) -> PoseResult:
@@ -194,6 +227,11 @@ class PoseEstimator:
         state["_cv_objects"] = None
         return state
 
+    def settings(self) -> dict:
+        """Every option that changes a pose (JSON-able): a pose table records it, and a loader only
+        reads a table whose settings equal its estimator's."""
+        return {name: getattr(self, name) for name in SETTING_NAMES}
+
     def _detector_and_matcher(self):
         pid = os.getpid()
         if self._cv_objects is None or self._cv_objects[0] != pid:
@@ -314,18 +352,60 @@ class PoseEstimator:
             PoseResult; identity pose and ``success=False`` when any check fails.
         """
         grey_cur, grey_near = to_grey(rgb_cur, "rgb_cur"), to_grey(rgb_near, "rgb_near")
-        depth_cur = np.asarray(depth_cur, dtype=np.float32)
-        if depth_cur.shape != grey_cur.shape:
-            raise ValueError(f"depth_cur is {depth_cur.shape}, rgb_cur is {grey_cur.shape}: sizes must match")
-        if np.asarray(K).shape != (3, 3):
-            raise ValueError(f"K must be 3 x 3, got shape {np.asarray(K).shape}")
+        cur = self._grey_features(grey_cur, depth_cur, K, "depth_cur", "rgb_cur")
+        return self.estimate_from_features(cur, self._grey_features(grey_near))
 
-        pixels_cur, desc_cur = self.detect(grey_cur)
-        pixels_near, desc_near = self.detect(grey_near)
+    def frame_features(self, rgb: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+                       name: str = "rgb") -> FrameFeatures:
+        """Keypoints of one image, detected once and reusable for every pair the frame belongs to.
+
+        Args:
+            rgb: H x W x 3 uint8 RGB (uncropped, unflipped).
+            depth, K: the frame's H x W sparse depth (metres, 0 = none) and 3 x 3 intrinsics when it
+                is the *current* frame of a pair (its keypoints are then lifted to 3D); None for a
+                frame used only as a nearby frame.
+        Returns:
+            FrameFeatures; ``estimate_from_features(cur, near)`` then equals ``estimate`` on the images.
+        """
+        if (depth is None) != (K is None):
+            raise ValueError("frame_features: give both depth and K (a current frame) or neither (a nearby frame)")
+        return self._grey_features(to_grey(rgb, name), depth, K, f"depth of {name}", name)
+
+    def _grey_features(self, grey: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+                       depth_name: str = "depth", image_name: str = "rgb") -> FrameFeatures:
+        """``frame_features`` of an H x W uint8 grey image (inputs checked before any detection)."""
+        if depth is not None:
+            depth = _checked_depth(depth, K, tuple(grey.shape), depth_name, image_name)
+        pixels, descriptors = self.detect(grey)
+        features = FrameFeatures(pixels=pixels, descriptors=descriptors, image_hw=tuple(grey.shape))
+        return features if depth is None else self._lift(features, depth, K)
+
+    def lift_features(self, features: FrameFeatures, depth: np.ndarray, K: np.ndarray,
+                      name: str = "rgb") -> FrameFeatures:
+        """The features of a frame detected as a nearby frame, made those of a current frame (its
+        keypoints lifted with its H x W depth and 3 x 3 K) without detecting them again."""
+        depth = _checked_depth(depth, K, tuple(features.image_hw), f"depth of {name}", name)
+        return self._lift(features, depth, K)
+
+    def _lift(self, features: FrameFeatures, depth: np.ndarray, K: np.ndarray) -> FrameFeatures:
         # only keypoints with a depth can enter PnP: matching just those cuts the matching time ~3x
-        points, keep = self.lift_to_3d(pixels_cur, depth_cur, K)
-        index_cur, index_near = self.match(None if desc_cur is None else desc_cur[keep], desc_near)
-        points, pixels_near = points[index_cur], pixels_near[index_near]
+        K = np.asarray(K, dtype=np.float64)
+        points, keep = self.lift_to_3d(features.pixels, depth, K)
+        lifted = None if features.descriptors is None else features.descriptors[keep]
+        return replace(features, K=K, points=points, lifted_descriptors=lifted)
+
+    def estimate_from_features(self, cur: FrameFeatures, near: FrameFeatures) -> PoseResult:
+        """``T_{cur->near}`` from the features of the current frame (with depth and K) and of the nearby one.
+
+        The same computation as ``estimate`` (which calls this), so a frame's features detected once
+        give, for each of its pairs, exactly the pose of the per-pair path.
+        """
+        if cur.points is None:
+            raise ValueError("estimate_from_features: the current frame's features need its depth and K "
+                             "(frame_features(rgb, depth, K))")
+        K = cur.K
+        index_cur, index_near = self.match(cur.lifted_descriptors, near.descriptors)
+        points, pixels_near = cur.points[index_cur], near.pixels[index_near]
         n_matches = len(points)
         if n_matches < self.min_matches:
             return failed_result(f"too few matches with depth ({n_matches} < {self.min_matches})", n_matches)
@@ -368,12 +448,19 @@ class PoseCache:
             raise ValueError(f"invalid pose cache key {key!r} (use PoseCache.make_key)")
         return self.cache_dir / f"{key}.json"
 
+    n_nonfinite = 0  # entries with a non-finite pose that get() met in this process (each recomputed)
+
     def get(self, key: str) -> PoseResult | None:
-        """The cached result for ``key``, or None when absent (or unreadable)."""
+        """The cached result for ``key``, or None when absent, unreadable or non-finite (then recomputed)."""
         path = self._path(key)
         try:
             entry = json.loads(path.read_text())
             T = np.array(entry["T"], dtype=np.float64).reshape(4, 4)
+            if not np.all(np.isfinite(T)):  # a NaN pose would silently void the photometric loss
+                self.n_nonfinite += 1
+                warnings.warn(f"pose cache entry {path} holds a non-finite pose: recomputing it "
+                              f"({self.n_nonfinite} such entries in this process)")
+                return None
             return PoseResult(T=T, success=bool(entry["success"]), n_matches=int(entry["n_matches"]),
                               n_inliers=int(entry["n_inliers"]), reason=str(entry["reason"]))
         except FileNotFoundError:

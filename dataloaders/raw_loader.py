@@ -26,18 +26,22 @@ runs on any recording.
 
 Splits (both layouts), chosen so validation needs no ground truth:
     * ``val``: the **last** ``ceil(val_fraction * n)`` frames (by frame order, at most ``n - 1``) of
-      each drive (of the folder): a contiguous block, so validation scenes are not the near-duplicate
-      neighbours of training frames. Both cameras of a frame fall in the same split. A fixed 10 %
+      each drive (of the folder): a contiguous block, so only its first frame borders a training
+      frame. Both cameras of a frame fall in the same split. A fixed 10 %
       (``holdout_fraction``) of each val frame's LiDAR points (after the crop) is withheld from
       ``d`` and returned as ``gt`` -- the same points every epoch and run (the generator is seeded by
       ``holdout_seed`` and a CRC32 of the sample name) -- with ``gt_is_heldout`` True and the
       dataset attribute ``gt_kind = "heldout_lidar"``, so the devkit metrics of the evaluation code
       score the prediction on real, unseen measurements. No augmentation.
-    * ``train``: every other frame; nearby frames are only drawn from the training part of the
-      sequence, so no val image enters training.
+    * ``train``: every other frame, except (``SequenceConfig.val_guard``, default on) the frames
+      just before the val block that are near-duplicates of its first frame (``near_duplicate_frames``:
+      their LiDAR, copied, predicts its held-out points better than its own points do -- a car
+      creeping or standing still, where copying the last training scan would beat every model);
+      they are left out and named in a warning. Nearby frames are only drawn from the training part
+      of the sequence, so no val image enters training.
 
-Static pairs (``LoaderConfig.static_translation_m``, 0.1 m): see ``FrameDataset``; each sample
-reports ``pose_static`` (and ``pose_static2``) for the trainer to count.
+Static pairs (``LoaderConfig.static_parallax_px``, 1 px of median LiDAR-point parallax): see
+``FrameDataset``; each sample reports ``pose_static`` (and ``pose_static2``) for the trainer to count.
 """
 from __future__ import annotations
 
@@ -54,7 +58,7 @@ import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import cv2
 import numpy as np
@@ -93,6 +97,9 @@ class SequenceConfig(LoaderConfig):
         holdout_fraction: share of each val frame's LiDAR points withheld from ``d`` as ``gt``;
             0 = val without ``gt``.
         holdout_seed: seed of the (per-frame, fixed) held-out choice.
+        val_guard: leave out of the train split the training frames next to a sequence's val block
+            that are near-duplicates of its first val frame (``near_duplicate_frames``: a slow or
+            standing car), with one warning naming them; False skips the check.
         projection_cache_dir: folder of the projected scans (kitti_raw); None = ``<root>/velodyne_projected``.
     """
     require_gt: bool = False
@@ -100,6 +107,7 @@ class SequenceConfig(LoaderConfig):
     val_fraction: float = VAL_FRACTION
     holdout_fraction: float = HOLDOUT_FRACTION
     holdout_seed: int = 0
+    val_guard: bool = True
     projection_cache_dir: str | None = None
 
     def __post_init__(self):
@@ -179,6 +187,46 @@ def holdout_rng(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(name.encode("utf-8"))])
 
 
+def near_duplicate_frames(val_input: np.ndarray, val_heldout: np.ndarray,
+                          candidates: Iterable[tuple[int, Callable[[], np.ndarray]]]) -> tuple[list[int], dict]:
+    """The training frames next to a val frame that are near-duplicates of it.
+
+    A training frame is a near-duplicate when its LiDAR, copied as it is (nearest-neighbour fill of
+    its points), predicts the val frame's held-out points with a lower RMSE than the nearest-neighbour
+    fill of the val frame's own input points: a model can then score on that val frame by recalling
+    the training frame rather than by completing depth (the car crept or stood still). On the real
+    Udacity drive (2011_09_26, 9-10 cm per frame at the end) the three frames before the val block
+    are; at KITTI's usual ~1 m per frame the frame before is not.
+
+    Args:
+        val_input, val_heldout: H x W metres (0 = none), the val frame's input and held-out points.
+        candidates: ``(frame, read its H x W LiDAR)`` pairs from the frame next to the val block
+            backwards; read lazily: the walk stops at the first frame that is not a near-duplicate.
+    Returns:
+        (the near-duplicate frames in walk order, {"own_rmse_m": float, "copy_rmse_m": {frame: float}}
+        with every frame read, the first non-duplicate included); no frames when nothing is held out.
+    """
+    from baselines.nearest import nearest_fill
+    held = val_heldout > 0
+    scores: dict[str, Any] = {"own_rmse_m": None, "copy_rmse_m": {}}
+    if not held.any() or not (val_input > 0).any():
+        return [], scores
+
+    def rmse(pred: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((pred[held].astype(np.float64) - val_heldout[held]) ** 2)))
+
+    own = scores["own_rmse_m"] = rmse(nearest_fill(val_input))
+    duplicates = []
+    for frame, read in candidates:
+        depth = read()
+        copy = rmse(nearest_fill(depth)) if (depth > 0).any() else math.inf
+        scores["copy_rmse_m"][frame] = copy
+        if not copy < own:
+            break
+        duplicates.append(frame)
+    return duplicates, scores
+
+
 def _near_candidates(frame: int, available: set[int], window: int) -> tuple[int, ...]:
     return tuple(frame + off for off in range(-window, window + 1) if off != 0 and frame + off in available)
 
@@ -209,6 +257,8 @@ class _SequenceDataset(FrameDataset):
         super().__init__(split, config, pose_estimator)
         self.heldout = split == "val" and config.holdout_fraction > 0
         self.gt_kind = "heldout_lidar" if self.heldout else None
+        # train split: sequence -> the training frames found to be near-duplicates of its val frames
+        self.near_duplicates: dict[str, dict[str, Any]] = {}
 
     def _finish_arrays(self, record: SampleRecord, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Val: withhold ``holdout_fraction`` of the cropped ``d``'s points as ``gt`` (H x W metres)."""
@@ -221,11 +271,62 @@ class _SequenceDataset(FrameDataset):
     def _extra_items(self, record: SampleRecord) -> dict[str, Any]:
         return {"gt_is_heldout": torch.tensor(True)} if self.heldout else {}
 
+    def _cropped_input(self, record: SampleRecord) -> np.ndarray:
+        """A frame's input LiDAR as its sample's ``d`` before any hold-out: sparsified, cropped (h x w metres)."""
+        arrays = self._sparsify_input(record, self._load_arrays(record), np.asarray(record.K, dtype=np.float64))
+        top, left, crop_hw = self._crop_box(arrays["d"].shape[:2])
+        return T.crop_array(arrays["d"], top, left, crop_hw)
+
+    def _guard_train_frames(self, sequence: str, train_frames: list[int], val_frames: list[int],
+                            record_of: Callable[[int], SampleRecord]) -> set[int]:
+        """Train split with ``SequenceConfig.val_guard``: the training frames of one sequence to leave out as
+        near-duplicates of its first val frame (``near_duplicate_frames``), recorded in ``self.near_duplicates``
+        (``_finish_listing`` names them in one warning).
+
+        Args:
+            train_frames, val_frames: the sequence's frame numbers of each split.
+            record_of: frame -> its record (the val frame's record names its held-out points).
+        """
+        cfg = self.config
+        if (self.split != "train" or not cfg.val_guard or not train_frames or not val_frames
+                or cfg.holdout_fraction <= 0):
+            return set()
+        first_val = record_of(min(val_frames))
+        d_input, d_heldout = T.holdout_points(self._cropped_input(first_val), cfg.holdout_fraction,
+                                              holdout_rng(cfg.holdout_seed, first_val.name))
+        candidates = ((f, lambda f=f: self._cropped_input(record_of(f))) for f in sorted(train_frames, reverse=True))
+        duplicates, scores = near_duplicate_frames(d_input, d_heldout, candidates)
+        if duplicates:
+            self.near_duplicates[sequence] = {"val_frame": first_val.name,
+                                              "frames": [record_of(f).name for f in sorted(duplicates)],
+                                              "n_train_left": len(train_frames) - len(duplicates), **scores}
+        return set(duplicates)
+
+    def _warn_near_duplicates(self) -> None:
+        """One warning naming the training frames the guard left out (the first sequences in full)."""
+        if not self.near_duplicates:
+            return
+        parts = []
+        for sequence, found in list(self.near_duplicates.items())[:4]:
+            frames, own = found["frames"], found["own_rmse_m"]
+            best = min(found["copy_rmse_m"].values())
+            parts.append(f"{sequence}: {len(frames)} frame(s) {frames[0]}{' .. ' + frames[-1] if len(frames) > 1 else ''}"
+                         f" before {found['val_frame']} (copying one predicts its held-out points with RMSE "
+                         f"{best:.2f} m, its own points {own:.2f} m)")
+        more = len(self.near_duplicates) - len(parts)
+        n_frames = sum(len(found["frames"]) for found in self.near_duplicates.values())
+        warnings.warn(f"{n_frames} training frame(s) left out as near-duplicates of the first validation frame of "
+                      f"their sequence (a car moving little between frames; --no-val-guard keeps them): "
+                      + "; ".join(parts) + (f"; and {more} more sequence(s)" if more > 0 else ""), stacklevel=4)
+
     def _finish_listing(self, records: list[SampleRecord], where: str) -> None:
+        self._warn_near_duplicates()
         if not records:
             raise FileNotFoundError(f"layout {self.layout!r}, split {self.split!r}: no samples in {where}"
                                     + (" (val_fraction is 0)" if self.split == "val" and
-                                       self.config.val_fraction == 0 else ""))
+                                       self.config.val_fraction == 0 else "")
+                                    + (" (every training frame is a near-duplicate of the validation frames: "
+                                       "a longer recording, or --no-val-guard)" if self.near_duplicates else ""))
         self.samples = evenly_spaced(records, self.config.max_samples)
 
 
@@ -374,24 +475,43 @@ class KittiRawDrives(_SequenceDataset):
         scans = _scan_files(drive.folder / "velodyne_points" / "data")
         images = {cam: {frame_number(p): p for p in png_stems(drive.folder / cam / "data").values()}
                   for cam in cfg.cameras}
+        missing = [cam for cam, frames in images.items() if not frames]
         images = {cam: frames for cam, frames in images.items() if frames}
+        if missing and images:
+            warnings.warn(f"camera(s) {', '.join(missing)} not found in {drive.folder} (no {missing[0]}/data/*.png): "
+                          f"using {', '.join(images)} only (--cameras {' '.join(images)} says so and silences this)",
+                          stacklevel=3)
         # one split boundary per drive (over every camera), so both images of a frame share a split
         sample_frames = sorted({f for frames in images.values() for f in frames if f in scans})
         chosen, boundary = split_frames(sample_frames, self.split, cfg.val_fraction)
-        chosen = set(chosen)
+        calibration = {camera: self._calibration(drive, camera) for camera in images}
+        sizes = {camera: _image_hw(frames[min(frames)]) for camera, frames in images.items()}
+
+        def record_of(camera: str, frame: int) -> RawSampleRecord:
+            K, P = calibration[camera]
+            frames = images[camera]
+            cache = self.cache_dir / drive.name / camera / projection_tag(P, sizes[camera], DEFAULT_MIN_DEPTH_M)
+            return RawSampleRecord(
+                name=f"{drive.name}/{camera}/{frame:010d}", sparse_path=cache / f"{frame:010d}.png",
+                rgb_path=frames[frame], K=K, drive=drive.name, camera=camera, frame=frame,
+                raw_image_dir=drive.folder / camera / "data", scan_path=scans[frame], P_velo_to_img=P,
+                image_hw=sizes[camera], frame_paths=frames)
+
+        guarded: set[int] = set()
+        if images:  # the guard reads the first camera: both images of a frame move together
+            guard_camera = next(iter(images))
+            with_scan = [f for f in sample_frames if f in images[guard_camera]]
+            val_frames = [f for f in with_scan if boundary is not None and f >= boundary]
+            guarded = self._guard_train_frames(drive.name, [f for f in with_scan if f not in val_frames], val_frames,
+                                               lambda f: record_of(guard_camera, f))
+        chosen = set(chosen) - guarded
         records = []
         for camera, frames in images.items():
             self.n_frames_without_scan += sum(1 for f in frames if f not in scans)
             in_split = {f for f in frames if (boundary is None or f < boundary) == (self.split == "train")}
-            K, P = self._calibration(drive, camera)
-            hw = _image_hw(frames[min(frames)])
-            cache = self.cache_dir / drive.name / camera / projection_tag(P, hw, DEFAULT_MIN_DEPTH_M)
+            in_split -= guarded
             for frame in sorted(f for f in frames if f in chosen):
-                record = RawSampleRecord(
-                    name=f"{drive.name}/{camera}/{frame:010d}", sparse_path=cache / f"{frame:010d}.png",
-                    rgb_path=frames[frame], K=K, drive=drive.name, camera=camera, frame=frame,
-                    raw_image_dir=drive.folder / camera / "data", scan_path=scans[frame], P_velo_to_img=P,
-                    image_hw=hw, frame_paths=frames)
+                record = record_of(camera, frame)
                 if cfg.with_near:
                     record.near_frames = _near_candidates(frame, in_split, cfg.near_window)
                     if not record.near_frames:
@@ -518,11 +638,21 @@ class DepthFolder(_SequenceDataset):
         chosen, boundary = split_frames(list(range(len(stems))), split, self.config.val_fraction)
         in_split = {i for i in range(len(stems)) if (boundary is None or i < boundary) == (split == "train")}
         self.sequence = _safe_key_part(self.root.resolve().name or "folder")
+
+        def record_of(index: int) -> FolderRecord:
+            return FolderRecord(name=stems[index], sparse_path=sparse[stems[index]], rgb_path=images[stems[index]],
+                                K=K, drive=self.sequence, camera="images", frame=index, frame_paths=frame_paths,
+                                stem=stems[index])
+
+        val_frames = [] if boundary is None else list(range(boundary, len(stems)))
+        guarded = self._guard_train_frames(str(self.root), [i for i in range(len(stems)) if i not in val_frames],
+                                           val_frames, record_of)
+        in_split -= guarded
         records = []
         for index in chosen:
-            record = FolderRecord(name=stems[index], sparse_path=sparse[stems[index]], rgb_path=images[stems[index]],
-                                  K=K, drive=self.sequence, camera="images", frame=index, frame_paths=frame_paths,
-                                  stem=stems[index])
+            if index in guarded:
+                continue
+            record = record_of(index)
             if self.config.with_near:
                 record.near_frames = _near_candidates(index, in_split, self.config.near_window)
                 if not record.near_frames:

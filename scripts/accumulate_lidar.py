@@ -7,10 +7,13 @@ KITTI built its semi-dense ground truth by accumulating the LiDAR scans of frame
 t and removing what disagreed with stereo. This does the same with nothing but the recording: the
 scans of the frames within ``--window`` are moved into frame t by the PnP-RANSAC pose between the two
 images (``dataloaders.pose_estimator``, the pose the photometric loss uses), projected, and a moved
-point is kept only if a point of frame t's own scan within ``--radius`` pixels has a depth within
-``--tolerance`` of it (this drops occluded points seen from the other viewpoint, moving objects and
-bad poses, the jobs KITTI's stereo check did). The result is about 2-3x denser than one scan and
-fills the gaps between scan lines; no ground truth, no labels.
+point is kept only if a point of frame t's cleaned scan within ``--radius`` pixels has a depth within
+``--tolerance`` of it. KITTI's stereo check becomes a multi-view photometric check: every point, the
+frame's own included, must land on the same 3 x 3 image patch in at least ``--photo-votes`` nearby
+images (mean grey difference <= ``--photo-threshold``), after KBNet's outlier rule on the frame's
+own scan (``--outlier-threshold``), which removes the points the LiDAR sees
+through foreground objects (it sits behind the camera), points of moving objects and bad poses. The
+result is denser than one scan and fills the gaps between scan lines; no ground truth, no labels.
 
 Writes the official depth-completion layout (docs/conventions.md), so the usual loader and
 ``-m dense`` train on it:
@@ -93,27 +96,91 @@ def consistent_with(moved: np.ndarray, scan: np.ndarray, radius: int, tolerance:
     return ok & (moved > 0)
 
 
+def grey_image(path: Path) -> np.ndarray:
+    """H x W float32 grey levels 0..255 of an RGB image file."""
+    from dataloaders.depth_io import read_rgb
+    return read_rgb(path).astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+
+
+def photo_error(depth: np.ndarray, grey_cur: np.ndarray, grey_near: np.ndarray, T_cur_to_near: np.ndarray,
+                K: np.ndarray) -> np.ndarray:
+    """Mean absolute grey difference (0..255) of the 3 x 3 patch around each depth pixel and the patch
+    where that 3D point lands in the nearby image; H x W, inf where there is no point or it leaves the image.
+
+    A LiDAR point seen through a foreground object (the LiDAR sits behind the camera) lands on the
+    background's pixel in the nearby image, not on the foreground's that the current pixel shows, so its
+    error is large; the same holds for points of moving objects and for a wrong pose.
+    """
+    import cv2
+
+    from dataloaders.pose_estimator import backproject
+    height, width = depth.shape
+    error = np.full((height, width), np.inf, dtype=np.float32)
+    v, u = np.nonzero(depth > 0)
+    points = backproject(np.stack([u, v], axis=1).astype(np.float64), depth[v, u].astype(np.float64), K)
+    points = points @ T_cur_to_near[:3, :3].T + T_cur_to_near[:3, 3]
+    front = points[:, 2] > 0.5
+    uv = points @ np.asarray(K, dtype=np.float64).T
+    qu, qv = uv[:, 0] / np.maximum(uv[:, 2], 1e-6), uv[:, 1] / np.maximum(uv[:, 2], 1e-6)
+    inside = front & (qu >= 1) & (qu <= width - 2) & (qv >= 1) & (qv <= height - 2) & \
+        (u >= 1) & (u <= width - 2) & (v >= 1) & (v <= height - 2)
+    u, v, qu, qv = u[inside], v[inside], qu[inside].astype(np.float32), qv[inside].astype(np.float32)
+    total = np.zeros(len(u), dtype=np.float32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near = cv2.remap(grey_near, (qu + dx)[None], (qv + dy)[None], cv2.INTER_LINEAR)[0]
+            total += np.abs(near - grey_cur[v + dy, u + dx])
+    error[v, u] = total / 9.0
+    return error
+
+
 def accumulate_frame(job: dict) -> dict:
-    """One frame's accumulated target; ``job`` holds its frame, images, depths, K and the settings."""
+    """One frame's accumulated target; ``job`` holds its frame, images, depths, K and the settings.
+
+    1. PnP poses to the nearby frames; 2. the frame's own points that pass the photometric test
+    (``photo_error`` below ``--photo-threshold`` in at least ``--photo-votes`` nearby images) form the
+    cleaned scan; 3. each nearby scan, moved into the frame, adds the points that the cleaned scan
+    confirms (``consistent_with``) and that pass the photometric test themselves.
+    """
     from dataloaders.depth_io import read_rgb
     from dataloaders.pose_estimator import PoseEstimator
     estimator = PoseEstimator(method=job["pose_method"])
     frame, depths, K = job["frame"], job["depths"], job["K"]
     rgb = read_rgb(job["images"][frame])
-    target = depths[frame].copy()
-    n_moved = n_kept = n_pairs = 0
+    grey = {g: grey_image(job["images"][g]) for g in [frame, *job["nears"]]}
+    poses = {}
     for near in job["nears"]:
         result = estimator.estimate(rgb, depths[frame], read_rgb(job["images"][near]), K)
-        if not result.success:
-            continue
-        n_pairs += 1
-        moved = move_scan(depths[near], result.T, K)
-        keep = consistent_with(moved, depths[frame], job["radius"], job["tolerance"]) & (target == 0)
+        if result.success:
+            poses[near] = result.T
+    votes = min(job["photo_votes"], max(1, len(poses) // 2)) if poses and job["photo_votes"] else 0
+
+    def photo_ok(depth: np.ndarray) -> np.ndarray:
+        if votes == 0:
+            return depth > 0
+        errors = np.stack([photo_error(depth, grey[frame], grey[g], T, K) for g, T in poses.items()])
+        return (depth > 0) & (np.sort(errors, axis=0)[votes - 1] <= job["photo_threshold"])
+
+    scan = depths[frame]
+    if job["outlier_threshold"] > 0:  # KBNet's rule: far behind the nearest point of a 7 x 7 window
+        import torch
+
+        from criteria import remove_sparse_outliers
+        clean = remove_sparse_outliers(torch.from_numpy(scan)[None, None], 7, job["outlier_threshold"])[0, 0].numpy()
+    else:
+        clean = scan
+    target = np.where(photo_ok(clean), clean, 0.0).astype(np.float32)
+    n_moved = n_kept = 0
+    for near, T in poses.items():
+        moved = move_scan(depths[near], T, K)
+        keep = consistent_with(moved, target, job["radius"], job["tolerance"]) & (target == 0)
+        keep &= photo_ok(np.where(keep, moved, 0.0))
         n_moved += int((moved > 0).sum())
         n_kept += int(keep.sum())
         target[keep] = moved[keep]
-    return {"frame": frame, "target": target, "n_pairs": n_pairs, "n_moved": n_moved, "n_kept": n_kept,
-            "n_scan": int((depths[frame] > 0).sum())}
+    return {"frame": frame, "target": target, "n_pairs": len(poses), "n_moved": n_moved, "n_kept": n_kept,
+            "n_scan": int((scan > 0).sum()), "n_scan_kept": int(((target > 0) & (scan > 0)).sum()),
+            "n_target": int((target > 0).sum())}
 
 
 def link(src: Path, dst: Path) -> None:
@@ -133,6 +200,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--window", type=int, default=5, help="scans of frames t-W..t+W (KITTI: 5)")
     parser.add_argument("--radius", type=int, default=3, help="pixels around a moved point searched for a confirming point")
     parser.add_argument("--tolerance", type=float, default=0.05, help="relative depth agreement of a confirmation")
+    parser.add_argument("--photo-threshold", type=float, default=8.0,
+                        help="largest mean grey difference (0..255) of a point's 3 x 3 patch in a nearby image")
+    parser.add_argument("--photo-votes", type=int, default=4,
+                        help="nearby images in which a point must pass the photometric test, at most half of "
+                             "those with a pose (0 = no test)")
+    parser.add_argument("--outlier-threshold", type=float, default=1.5,
+                        help="metres: a frame's own point this much farther than the nearest point of its 7 x 7 "
+                             "window is dropped first (criteria.remove_sparse_outliers; 0 = keep all)")
     parser.add_argument("--val-frames", type=int, default=4, help="last frames forming the val split")
     parser.add_argument("--pose-method", default="sift", choices=("sift", "orb"))
     parser.add_argument("--workers", type=int, default=1)
@@ -156,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
         same = [g for g in frames if splits[g] == splits[f] and 0 < abs(g - f) <= args.window]
         jobs.append({"frame": f, "nears": same, "images": {g: images[g] for g in [f, *same]},
                      "depths": {g: depths[g] for g in [f, *same]}, "K": K,
-                     "pose_method": args.pose_method, "radius": args.radius, "tolerance": args.tolerance})
+                     "pose_method": args.pose_method, "radius": args.radius, "tolerance": args.tolerance,
+                     "photo_threshold": args.photo_threshold, "photo_votes": args.photo_votes,
+                     "outlier_threshold": args.outlier_threshold})
     from tqdm import tqdm
 
     from dataloaders.depth_io import write_depth_png
@@ -176,12 +253,17 @@ def main(argv: list[str] | None = None) -> int:
         link(calib_dir / name, args.out / "kitti_raw" / date / name)
     n_scan = sum(s["n_scan"] for s in stats)
     n_kept = sum(s["n_kept"] for s in stats)
+    n_target = sum(s["n_target"] for s in stats)
     summary = {"drive": str(args.drive), "window": args.window, "radius": args.radius, "tolerance": args.tolerance,
+               "photo_threshold": args.photo_threshold, "photo_votes": args.photo_votes,
+               "outlier_threshold": args.outlier_threshold,
+               "scan_kept": sum(s["n_scan_kept"] for s in stats) / max(1, n_scan),
                "pose_method": args.pose_method, "n_frames": len(stats), "n_val": args.val_frames,
-               "density_gain": (n_scan + n_kept) / max(1, n_scan), "frames": sorted(stats, key=lambda s: s["frame"])}
+               "density_gain": n_target / max(1, n_scan), "frames": sorted(stats, key=lambda s: s["frame"])}
     (args.out / "accumulation.json").write_text(json.dumps(summary, indent=1))
     print(f"{len(stats)} frames ({args.val_frames} val) -> {args.out}; targets hold {summary['density_gain']:.2f}x "
-          f"the points of one scan ({n_kept} moved points kept of {sum(s['n_moved'] for s in stats)})")
+          f"the points of one scan; {100 * summary['scan_kept']:.1f} % of the frames' own points pass the "
+          f"photometric test; {n_kept} moved points kept of {sum(s['n_moved'] for s in stats)}")
     return 0
 
 

@@ -19,8 +19,17 @@ Sections (``--sections``, comma separated; default ``model,levers,data``):
           cache holds the first epoch's pairs) and the first epoch's draws again (every pose cached);
           PnP seconds per pair for SIFT and ORB. Runs on ``--data-folder``, else on a small synthetic
           set generated into a temporary folder (or ``--cache-dir``).
-  train   with ``--train-seconds S``: S seconds of dense-mode training on the same data set through
-          the real loader; samples/s and peak memory.
+  train   with ``--train-seconds S``: S seconds of training on the same data set through the real
+          loader, dense (default) or ``--train-mode sparse+photo`` (poses from the pose tables of
+          ``--train-pose-cache``); samples/s, data vs compute seconds per step, peak memory.
+  poses   (not in the default sections) on real frames, ``--pose-drive`` (default the udacity drive
+          of ../shared/realdata, linked, never copied): pairs/s per core of today's per-pair PnP
+          path vs per-frame feature reuse (scripts/precompute_poses.py), SIFT and ORB, at the full
+          375 x 1242; the share of poses read back from a pose table that equal the per-pair
+          estimates; sparse+photo samples/s of one loader worker at 352 x 1216 with the tables,
+          without them and with a warm per-pair cache; the estimated time to precompute the KITTI
+          train split (85,898 frames x 6 nearby frames) on 16 cores; SIFT vs ORB against OXTS
+          (``--oxts-data``).
 
 Each timed network case runs in a fresh subprocess (unless ``--no-isolate``), so the peak memory
 (VmHWM on the CPU, ``torch.cuda.max_memory_allocated`` on CUDA), torch.compile caches and backend
@@ -54,7 +63,7 @@ if __package__ in (None, ""):
 import torch  # noqa: E402
 
 from benchmarks.common import AMP_DTYPES, RESULT_PREFIX, machine_info  # noqa: E402
-from benchmarks.data import data_section, ensure_data_root  # noqa: E402
+from benchmarks.data import data_section, ensure_data_root, poses_section  # noqa: E402
 from benchmarks.levers import levers_section, selected_levers  # noqa: E402
 from benchmarks.network import count_flops, model_section  # noqa: E402
 from benchmarks.peak import measure_peaks  # noqa: E402
@@ -63,7 +72,8 @@ from benchmarks.runner import CaseRunner, run_worker  # noqa: E402
 from benchmarks.train import train_section  # noqa: E402
 from model import required_keys  # noqa: E402
 
-SECTIONS = ("model", "levers", "data", "train")
+SECTIONS = ("model", "levers", "data", "train", "poses")
+REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 DEFAULT_SECTIONS = ("model", "levers", "data")
 
 
@@ -109,12 +119,28 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="frames per synthetic drive (ground truth exists for frames 5..N-6)")
     parser.add_argument("--data-samples", type=int, default=8, help="samples per loader epoch (data section)")
     parser.add_argument("--pnp-pairs", type=int, default=6, help="frame pairs timed per PnP method")
+    parser.add_argument("--pose-drive", type=Path, default=REALDATA / "udacity_sfnd_kitti" / "2011_09_26",
+                        help="poses section: a raw drive folder (image_02/data, velodyne_points/data; default the "
+                             "real udacity frames)")
+    parser.add_argument("--pose-calib", type=Path, default=REALDATA / "packnet_kitti_tiny" / "2011_09_26",
+                        help="poses section: the date folder with calib_cam_to_cam.txt, calib_velo_to_cam.txt")
+    parser.add_argument("--pose-n-frames", type=int, default=24, help="poses section: first N frames of the drive")
+    parser.add_argument("--pose-samples", type=int, default=12, help="poses section: loader samples timed per case")
+    parser.add_argument("--pose-chunk-frames", type=int, default=32,
+                        help="poses section: frames per chunk of the per-frame path (precompute_poses.py's default)")
+    parser.add_argument("--oxts-data", type=Path, default=REALDATA / "packnet_kitti_tiny",
+                        help="poses section: real frames with OXTS for SIFT vs ORB accuracy (skipped if absent)")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     parser.add_argument("--train-seconds", type=float, default=0.0,
                         help="train section: seconds of dense-mode training (0 = skip)")
     parser.add_argument("--train-amp", default=None, choices=sorted(AMP_DTYPES),
                         help="train section: autocast dtype (default fp32)")
     parser.add_argument("--train-channels-last", action="store_true", help="train section: channels_last")
+    parser.add_argument("--train-mode", default="dense", choices=("dense", "sparse+photo"),
+                        help="train section: dense (masked MSE on GT) or sparse+photo (nearby frames + PnP poses)")
+    parser.add_argument("--train-pose-cache", type=Path, default=None,
+                        help="train section, sparse+photo: pose cache folder whose precomputed tables serve the "
+                             "poses (scripts/precompute_poses.py; default: PnP on the fly)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout (table on stderr)")
     parser.add_argument("--json-out", type=Path, default=None, help="also write the JSON object to this file")
     parser.add_argument("--worker-spec", default=None, help=argparse.SUPPRESS)
@@ -142,7 +168,8 @@ def _check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         required_keys(args.modality)
     except ValueError as exc:
         parser.error(f"--modality: {exc}")
-    for name in ("height", "width", "batch_size", "iters", "data_samples", "pnp_pairs"):
+    for name in ("height", "width", "batch_size", "iters", "data_samples", "pnp_pairs", "pose_n_frames",
+                 "pose_samples", "pose_chunk_frames"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.warmup < 0 or args.workers < 0:
@@ -194,6 +221,10 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None]) -> dict[
             if "train" in args.sections:
                 log("train section:")
                 results["train_run"] = train_section(args, device, root, runner)
+    if "poses" in args.sections:
+        log("poses section:")
+        with tempfile.TemporaryDirectory(prefix="s2d_benchmark_poses_") as scratch:
+            results["poses"] = poses_section(args, Path(scratch), log)
     results["machine"]["load_avg_1_5_15min_end"] = list(os.getloadavg())
     results["targets"] = evaluate_targets(results, (args.height, args.width))
     return results

@@ -4,7 +4,8 @@ Example:
     python scripts/make_generic_folder.py --synthetic-root DATA --drive 2011_09_26_drive_0001_sync --out RIG
 writes ``RIG/images/<frame>.png``, ``RIG/sparse_depth/<frame>.png`` (uint16, metres x 256; or .npy /
 .npz with ``--format``) and ``RIG/intrinsics.txt``. Without ``--synthetic-root`` the default
-synthetic set is generated into (or reused from) ``--cache-dir`` first.
+synthetic set is reused from (or generated into) ``--cache-dir`` first: by default main.py's cache, so
+after the quick start nothing is generated.
 """
 from __future__ import annotations
 
@@ -23,8 +24,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--synthetic-root", type=Path, default=None,
                         help="a synthetic set (synthetic/); default: generate into --cache-dir")
-    parser.add_argument("--cache-dir", type=Path, default=Path("cache"),
-                        help="where the default synthetic set is generated (default: ./cache)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="where the default synthetic set is (or is generated): default main.py's, "
+                             "$S2D_CACHE or ~/.cache/sparse2dense/synthetic_kitti")
     parser.add_argument("--drive", default=None, help="drive to export (default: the set's first drive)")
     parser.add_argument("--camera", default="image_02", choices=("image_02", "image_03"))
     parser.add_argument("--format", dest="sparse_format", default="png", choices=("png", "npy", "npz"),
@@ -47,8 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     root = args.synthetic_root
     try:
         if root is None:
+            from options import default_cache_dir
             from synthetic import ensure_synthetic_dataset
-            root = ensure_synthetic_dataset(args.cache_dir)
+            root = ensure_synthetic_dataset(args.cache_dir or default_cache_dir(), progress=True)
         drive = args.drive or first_drive(root)
         summary = export_generic_folder_from_synthetic(root, drive, args.out, camera=args.camera,
                                                        sparse_format=args.sparse_format)

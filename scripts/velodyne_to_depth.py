@@ -1,4 +1,4 @@
-"""Project raw KITTI Velodyne scans into a camera and write ``velodyne_raw``-style uint16 depth PNGs.
+r"""Project raw KITTI Velodyne scans into a camera and write ``velodyne_raw``-style uint16 depth PNGs.
 
 Example:
     python scripts/velodyne_to_depth.py --bin DRIVE/velodyne_points/data --calib-dir DATE_DIR \

@@ -44,7 +44,7 @@ from .renderer import View, render_view, surface_depth
 from .road import Road
 from .scene import DriveScene, Prims, build_drive_scene
 from .writer import (DriveJob, config_hash, count_see_through, drive_paths, drive_plan, ensure_synthetic_dataset,
-                     generate_dataset, generate_drive, measured_densities, read_poses)
+                     generate_dataset, generate_drive, measured_densities, read_poses, synthetic_dataset_status)
 
 __all__ = [
     # config
@@ -59,5 +59,5 @@ __all__ = [
     "View", "render_view", "surface_depth", "Road", "DriveScene", "Prims", "build_drive_scene",
     # writer
     "DriveJob", "config_hash", "count_see_through", "drive_paths", "drive_plan", "ensure_synthetic_dataset",
-    "generate_dataset", "generate_drive", "measured_densities", "read_poses",
+    "generate_dataset", "generate_drive", "measured_densities", "read_poses", "synthetic_dataset_status",
 ]

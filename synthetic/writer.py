@@ -8,9 +8,15 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
+import signal
+import socket
 import tempfile
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -19,7 +25,8 @@ import cv2
 import numpy as np
 
 from dataloaders.calibration import write_cam_to_cam, write_rigid
-from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png, write_intrinsics_txt, write_rgb
+from dataloaders.depth_io import (read_depth_png, read_rgb, unique_temp_path, write_depth_png, write_intrinsics_txt,
+                                  write_rgb)
 
 from .config import (COMPLETE_MARKER, GENERATOR_VERSION, GT_FRAME_MARGIN, GT_TOLERANCE_MAX_M, GT_TOLERANCE_MIN_M,
                      GT_TOLERANCE_REL, KITTI_DATE_INTRINSICS, STEREO_BASELINE_M, LidarConfig, SyntheticConfig,
@@ -33,7 +40,7 @@ from .scene import build_drive_scene
 def _write_uint8_png(path: Path, image: np.ndarray) -> None:
     """Write an H x W uint8 image as PNG (atomically: temp file + rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    tmp = unique_temp_path(path, ".tmp" + path.suffix)
     if not cv2.imwrite(str(tmp), np.ascontiguousarray(image, dtype=np.uint8)):
         raise OSError(f"cannot write image: {path}")
     os.replace(tmp, path)
@@ -250,9 +257,11 @@ def measured_densities(results: list[dict], config: SyntheticConfig) -> dict[str
     return out
 
 
-def generate_dataset(out_dir: str | os.PathLike, config: SyntheticConfig | None = None) -> dict:
+def generate_dataset(out_dir: str | os.PathLike, config: SyntheticConfig | None = None,
+                     progress: bool = False) -> dict:
     """Generate the whole dataset under ``out_dir`` (must be empty or absent). Returns the info
-    dict that is also written to ``out_dir/dataset_info.json``."""
+    dict that is also written to ``out_dir/dataset_info.json``. ``progress``: a progress bar over the
+    drives (stderr)."""
     config = config or SyntheticConfig()
     config.validate()
     root = Path(out_dir)
@@ -268,11 +277,20 @@ def generate_dataset(out_dir: str | os.PathLike, config: SyntheticConfig | None 
     jobs = [DriveJob(config, p["index"], p["name"], p["date"], p["split"], tuple(map(tuple, Ks[p["date"]])), str(root))
             for p in plan]
     n_workers = min(config.workers, len(jobs))
+    from tqdm import tqdm
+    bar = tqdm(total=len(jobs), desc="generating synthetic drives", unit="drive", disable=not progress)
     if n_workers > 1:
         with ProcessPoolExecutor(max_workers=n_workers, mp_context=get_context("spawn")) as pool:
-            results = list(pool.map(generate_drive, jobs))
+            results = []
+            for result in pool.map(generate_drive, jobs):  # in order: the bar moves as drives complete
+                results.append(result)
+                bar.update()
     else:
-        results = [generate_drive(job) for job in jobs]
+        results = []
+        for job in jobs:
+            results.append(generate_drive(job))
+            bar.update()
+    bar.close()
     n_sel, n_test = _write_depth_selection(root, plan, config, Ks)
     top, left, hc, wc = crop_window(hw)
     info = {
@@ -296,16 +314,94 @@ def config_hash(config: SyntheticConfig) -> str:
     return hashlib.sha256(json.dumps(config.identity(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def ensure_synthetic_dataset(cache_dir: str | os.PathLike, config: SyntheticConfig | None = None) -> Path:
-    """The dataset for ``config`` under ``cache_dir``, generated on first use.
+TEMP_PREFIX = ".synthetic_kitti_"
+LEGACY_TEMP_MAX_AGE_S = 3600.0  # temp folders without an owner (older versions) untouched this long are stale
+
+
+def _host_tag() -> str:
+    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temp_folders(cache: Path) -> list[Path]:
+    """Remove the temporary folders of generations that died (SIGKILL, power loss) in ``cache``.
+
+    A temporary folder is named ``.synthetic_kitti_<hash>.<host>.<pid>.<random>``: it is stale when that
+    process no longer runs on this host (folders of other hosts are left alone). Folders of older
+    versions (``.synthetic_kitti_<hash>.<random>``) are stale once untouched for an hour.
+    """
+    removed = []
+    for folder in cache.glob(TEMP_PREFIX + "*"):
+        parts = folder.name[1:].split(".")
+        if not folder.is_dir():
+            continue
+        if len(parts) == 4 and parts[2].isdigit():
+            stale = parts[1] == _host_tag() and not _process_alive(int(parts[2]))
+        elif len(parts) == 2:
+            try:
+                newest = max([folder.stat().st_mtime] + [child.stat().st_mtime for child in folder.iterdir()])
+            except OSError:
+                continue
+            stale = time.time() - newest > LEGACY_TEMP_MAX_AGE_S
+        else:
+            continue
+        if stale:
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+@contextmanager
+def _sigterm_exits():
+    """While generating: SIGTERM raises SystemExit(143) (in the main thread), so that the temporary
+    folder is removed on the way out instead of being left behind."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, _exit)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def synthetic_dataset_status(cache_dir: str | os.PathLike, config: SyntheticConfig | None = None
+                             ) -> tuple[Path, bool]:
+    """(the folder of ``config``'s dataset under ``cache_dir``, whether it is complete there already, i.e.
+    whether ``ensure_synthetic_dataset`` will reuse it rather than generate it). Reads only."""
+    config = config or SyntheticConfig()
+    final = Path(cache_dir) / f"synthetic_kitti_{config_hash(config)}"
+    marker = final / COMPLETE_MARKER
+    return final, marker.is_file() and marker.read_text() == json.dumps(config.identity(), sort_keys=True)
+
+
+def ensure_synthetic_dataset(cache_dir: str | os.PathLike, config: SyntheticConfig | None = None,
+                             progress: bool = False) -> Path:
+    """The dataset for ``config`` under ``cache_dir``, generated on first use (``progress``: with a
+    progress bar over the drives).
 
     Generation goes to a temporary folder that is renamed into place once complete (with a marker
-    holding the config), so an interrupted run never leaves a half-written dataset behind.
+    holding the config), so an interrupted run never leaves a half-written dataset behind. Ctrl-C and
+    SIGTERM remove the temporary folder; one left by a killed process is removed by the next call.
     """
     config = config or SyntheticConfig()
     config.validate()
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_folders(cache)
     identity = json.dumps(config.identity(), sort_keys=True)
     final = cache / f"synthetic_kitti_{config_hash(config)}"
     marker = final / COMPLETE_MARKER
@@ -313,15 +409,16 @@ def ensure_synthetic_dataset(cache_dir: str | os.PathLike, config: SyntheticConf
         return final
     if final.exists():  # left by an incompatible or foreign run: regenerate
         shutil.rmtree(final)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=cache))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{_host_tag()}.{os.getpid()}.", dir=cache))
     try:
-        generate_dataset(tmp, config)
-        (tmp / COMPLETE_MARKER).write_text(identity)
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if not (marker.is_file() and marker.read_text() == identity):  # not a concurrent twin
-                raise
+        with _sigterm_exits():
+            generate_dataset(tmp, config, progress=progress)
+            (tmp / COMPLETE_MARKER).write_text(identity)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if not (marker.is_file() and marker.read_text() == identity):  # not a concurrent twin
+                    raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -62,8 +62,12 @@ def test_real_drive_gives_denser_targets_in_the_official_layout(tmp_path):
     base = "2011_09_26_drive_0001_sync/proj_depth"
     scan = read_depth_png(out / "data_depth_velodyne" / "train" / base / "velodyne_raw/image_02/0000000001.png")
     target = read_depth_png(out / "data_depth_annotated" / "train" / base / "groundtruth/image_02/0000000001.png")
-    assert np.array_equal(target[scan > 0], scan[scan > 0])  # the frame's own scan is part of its target
-    assert (target > 0).sum() > 1.3 * (scan > 0).sum()
+    kept = (scan > 0) & (target == scan)  # the frame's own points that pass the checks keep their depth
+    assert 0.7 < kept.sum() / (scan > 0).sum() < 1.0  # a few (seen through objects, moving) are dropped
+    assert (target > 0).sum() > 1.1 * (scan > 0).sum()
+    import json
+    summary = json.loads((out / "accumulation.json").read_text())
+    assert summary["n_frames"] == 4 and summary["density_gain"] > 1.1 and 0.7 < summary["scan_kept"] < 1.0
     train = KittiDepth(out, "train", LoaderConfig(modality="d", require_gt=True))
     val = KittiDepth(out, "val", LoaderConfig(modality="d", require_gt=True))
     assert len(train) == 3 and len(val) == 1 and train[0]["gt"].shape == (1, 352, 1216)

@@ -143,3 +143,45 @@ def test_gemm_peak_is_a_positive_rate():
 @pytest.mark.parametrize("amp, device, expected", [(None, "cpu", "fp32"), ("bf16", "cpu", "bf16")])
 def test_peak_dtype_follows_the_compute_dtype(amp, device, expected):
     assert peak.compute_dtype_key(amp, device) == expected
+
+
+def test_poses_section_on_a_generated_raw_drive(tmp_path):
+    """The poses section (feature reuse, pose tables, loader with / without them) on a tiny synthetic raw drive
+    standing in for the real frames; the OXTS accuracy part is skipped when its folder is absent."""
+    from synthetic import SyntheticConfig, generate_dataset
+    generate_dataset(tmp_path / "syn", SyntheticConfig(n_drives=2, n_frames=12, height=96, width=320, workers=1,
+                                                       velodyne_bin=True))
+    date = tmp_path / "syn" / "kitti_raw" / "2011_09_26"
+    out = run_script("--sections", "poses", "--pose-drive", str(date / "2011_09_26_drive_0001_sync"),
+                     "--pose-calib", str(date), "--pose-n-frames", "8", "--pose-samples", "2",
+                     "--oxts-data", str(tmp_path / "no_oxts"), "--json", timeout=180)
+    poses = out["poses"]
+    for method in ("sift", "orb"):
+        row = poses[method]
+        assert row["image_hw"] == [96, 320] and row["n_frames"] == 7 and row["n_pairs"] == 30  # frame 7 is val
+        assert row["identical_fraction"] == 1.0  # reused features: the per-pair poses, bit for bit
+        assert row["per_frame"]["detections_per_pair"] == pytest.approx(7 / 30)  # each frame detected once
+        assert row["speedup_per_core"] > 0 and row["per_pair"]["pairs_per_cpu_s"] > 0
+    assert poses["sift"]["table_identical_fraction"] == 1.0
+    loader = poses["loader"]
+    assert loader["with_table"]["table_hits"] >= 2 and loader["with_table"]["table_misses"] == 0
+    for name in ("with_table", "without_table", "per_pair_cache"):
+        assert loader[name]["n_samples"] == 2 and loader[name]["samples_per_s"] > 0
+    assert loader["per_pair_cache"]["cache_entries"] >= 1
+    assert poses["kitti_estimate"]["pairs"] == 85_898 * 6 and poses["kitti_estimate"]["hours"] > 0
+    assert "skipped" in poses["accuracy"]
+    targets = {t["target"]: t for t in out["targets"]}
+    assert {"feature_reuse_speedup_per_core", "table_poses_identical_fraction", "table_sample_load_s",
+            "kitti_precompute_hours_16_cores"} <= set(targets)
+    assert targets["table_sample_load_s"]["direction"] == "<=" and targets["table_poses_identical_fraction"]["met"]
+
+
+def test_pose_targets_upper_bounds():
+    results = {"poses": {"sift": {"speedup_per_core": 2.0, "speedup_wall": 3.0, "image_hw": [375, 1242], "n_pairs": 10,
+                                  "table_identical_fraction": 0.9},
+                         "loader": {"with_table": {"mean_s": 0.08, "median_s": 0.07, "image_hw": [352, 1216]}},
+                         "kitti_estimate": {"hours": 2.5, "hours_by_wall": 3.0, "pairs": 515388, "cores": 16}}}
+    rows = {t["target"]: t for t in report.evaluate_targets(results, (352, 1216))}
+    assert not rows["feature_reuse_speedup_per_core"]["met"] and not rows["table_poses_identical_fraction"]["met"]
+    assert rows["table_sample_load_s"]["met"]  # 0.08 s <= 0.1 s
+    assert not rows["kitti_precompute_hours_16_cores"]["met"]  # 2.5 h > 2 h

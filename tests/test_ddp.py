@@ -57,6 +57,48 @@ def _ddp_worker(rank: int, port: int, argv: list[str], out_dir: str) -> None:
         helper.shutdown_distributed()
 
 
+def _gloo_threads() -> list[str]:
+    """Names of this process's gloo threads (ProcessGroupGloo workers, the gloo TCP loop), from /proc."""
+    names = []
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+        except OSError:  # the thread ended meanwhile
+            continue
+        if "gloo" in name:
+            names.append(name)
+    return sorted(names)
+
+
+def _teardown_worker(rank: int, port: int, out_dir: str) -> None:
+    """Start the process group, wrap a network in DDP (which imports torch._dynamo and with it
+    torch.distributed.nn.functional), shut down; record the gloo threads still running."""
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(WORLD_SIZE), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    imported_before = "torch.distributed.nn.functional" in sys.modules
+    ctx = helper.init_distributed(force_cpu=True)
+    model = torch.nn.parallel.DistributedDataParallel(torch.nn.Linear(3, 1))
+    model(torch.ones(2, 3)).sum().backward()
+    running = _gloo_threads()
+    del model
+    helper.shutdown_distributed()
+    torch.save({"imported_before": imported_before, "while_running": running, "after_shutdown": _gloo_threads(),
+                "world_size": ctx.world_size}, Path(out_dir) / f"threads_{rank}.pt")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread names are read from /proc (Linux)")
+def test_shutdown_ends_the_gloo_threads(tmp_path):
+    """The cause of the rare SIGABRT at exit of torchrun runs: the process group must really end in
+    shutdown_distributed, not in interpreter teardown."""
+    mp.spawn(_teardown_worker, args=(_free_port(), str(tmp_path)), nprocs=WORLD_SIZE, join=True)
+    for rank in range(WORLD_SIZE):
+        record = torch.load(tmp_path / f"threads_{rank}.pt", weights_only=True)
+        assert record["world_size"] == WORLD_SIZE and not record["imported_before"]
+        assert record["while_running"], "no gloo thread seen while the process group ran: nothing was tested"
+        assert record["after_shutdown"] == [], record
+
+
 def test_ddp_two_gloo_processes_stay_in_sync(tiny_root, tmp_path):
     results = tmp_path / "results"
     argv = tiny_args(tiny_root, results, "-m", "sparse", "-i", "d", "--width", "8", "-b", "2", "--epochs", "1",

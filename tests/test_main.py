@@ -76,6 +76,17 @@ def test_defaults_follow_the_paper():
     assert (reference.lr_step, reference.lr_gamma) == (5, 0.1)
 
 
+def test_w_smooth_without_a_smoothness_term_warns():
+    import warnings
+    for mode in ("sparse", "dense"):
+        with pytest.warns(UserWarning, match=f"--w-smooth 0.5 has no effect with --train-mode {mode}"):
+            options.parse_args(["-m", mode, "--w-smooth", "0.5"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        options.parse_args(["-m", "sparse+photo", "--w-smooth", "0.5"])  # used
+        options.parse_args(["-m", "sparse"])  # not given
+
+
 @pytest.mark.parametrize("modality", ["rgb", "g"])
 @pytest.mark.parametrize("mode", ["photo", "sparse+photo", "dense+photo"])
 def test_photo_modes_refuse_inputs_without_depth(mode, modality, capsys):
@@ -236,7 +247,7 @@ def _check_evaluation(run: Path, tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "model (semi-dense GT)" in out and "nearest (dense GT, full frame)" in out
     record = json.loads((run / "eval_select.json").read_text())
-    assert set(record["results"]) == {"model", "nearest"}
+    assert set(record["results"]) == {"model", "nearest", "ip_basic"}
     assert {"gt", "dense", "top"} <= set(record["results"]["model"])
     assert (run / "eval_select.md").read_text().count("|") > 20
 
@@ -410,3 +421,56 @@ def test_predict_intrinsics_sources(tmp_path):
     assert predict.read_predict_intrinsics(folder, "frame7", "image_02")[1, 1] == 6
     with pytest.raises(wiring.InputError, match="frame8.txt"):
         predict.read_predict_intrinsics(folder, "frame8", "image_02")
+
+
+def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
+    net = DepthCompletionNet("rgbd", 18, width=8)
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    write_rgb(tmp_path / "a.png", np.full((24, 40, 3), 90, np.uint8))
+    sparse = np.zeros((24, 40), np.float32)
+    sparse[::4, ::3] = 12.0
+    write_depth_png(tmp_path / "a_lidar.png", sparse)
+    out = tmp_path / "out"
+    assert main.main(["--predict", str(ckpt), "--rgb", str(tmp_path / "a.png"), "--sparse", str(tmp_path / "a_lidar.png"),
+                      "--out", str(out), "--color-bar", "--cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "no --intrinsics" in printed and "colour 0-12 m" in printed
+    assert read_depth_png(out / "a_depth.png").shape == (24, 40)
+    assert not list(out.glob("*.ply"))
+    from dataloaders.depth_io import read_rgb
+    coloured = read_rgb(out / "a_depth_color.png")
+    assert coloured.shape[1] == 40 and coloured.shape[0] > 24  # the colour bar below the image
+    with pytest.raises(SystemExit) as exit_info:
+        main.main(["--evaluate", str(ckpt), "--color-bar"])  # --predict only
+    assert exit_info.value.code == 2 and "--color-bar is only used with --predict" in capsys.readouterr().err
+
+
+def test_comparison_grid_has_titles_and_a_colour_bar_in_metres():
+    rows = [{"rgb": torch.full((3, 32, 96), 128.0), "d": torch.zeros(1, 32, 96),
+             "pred": torch.full((1, 32, 96), 5.0), "gt": None}]
+    grid = helper.comparison_grid(rows, 40.0, titles=("image", "LiDAR", "prediction", "dense GT"))
+    plain = helper.colorize_depth(np.full((32, 96), 5.0, np.float32), 40.0)
+    assert grid.shape[1] == 4 * 96 + 3 * 2 and grid.shape[0] > 32 + 16  # a title row above, a colour bar below
+    body = [y for y in range(grid.shape[0]) if np.array_equal(grid[y, 2 * 98:2 * 98 + 96], plain[0])]
+    assert len(body) == 32  # the prediction tile, unchanged
+    bar = helper.color_bar(200, 40.0)
+    row = bar[bar.shape[0] // 4 + 2]  # a row through the strip
+    near, far = helper.colorize_depth(np.array([[0.1, 39.9]], np.float32), 40.0)[0]
+    strip = row[(row != 255).any(axis=1)]
+    assert np.abs(strip[0].astype(int) - near).max() <= 20 and np.abs(strip[-1].astype(int) - far).max() <= 20
+    assert (bar[-bar.shape[0] // 2:] < 128).any()  # the labels below
+
+
+def test_data_setup_says_whether_it_generates_or_reuses(tmp_path, monkeypatch, capsys):
+    import synthetic
+    calls = []
+    monkeypatch.setattr(synthetic, "ensure_synthetic_dataset",
+                        lambda cache_dir, progress=False: calls.append(progress) or tmp_path / "set")
+    args = options.parse_args(["--cache-dir", str(tmp_path)])
+    for ready, expected in ((False, "generating it now"), (True, "reusing it")):
+        monkeypatch.setattr(synthetic, "synthetic_dataset_status", lambda cache_dir: (tmp_path / "set", ready))
+        assert wiring.resolve_data_folder(args) == tmp_path / "set"
+        out = capsys.readouterr().out
+        assert expected in out and str(tmp_path / "set") in out
+    assert calls == [True, False]  # a progress bar only while generating

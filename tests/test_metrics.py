@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from metrics import (METRIC_DIRECTION, METRIC_KEYS, MIN_PRED_DEPTH, MetricAccumulator,
+from metrics import (METRIC_DIRECTION, METRIC_KEYS, MIN_PRED_DEPTH, MetricAccumulator, as_devkit_scores, devkit_fill,
                      compute_depth_metrics, format_metrics_table, is_better)
 from tests.conftest import realdata
 
@@ -248,3 +248,36 @@ def test_real_semidense_gt_scaled_prediction():
             1000 * 0.05 / 1.05 * float((1.0 / gt[valid].astype(np.float64)).mean()), rel=1e-5)
         acc.add_metrics(metrics)
     assert acc.count == len(paths) and acc.mean()["abs_rel"] == pytest.approx(0.05, abs=1e-6)
+
+
+def test_large_values_are_rounded_like_their_column():
+    text = format_metrics_table({"a": {"rmse": 14701.7, "mae": 9299.04}}, keys=["rmse", "mae"])
+    assert text.splitlines()[2].split()[1:] == ["14702", "9299"]
+
+
+def test_devkit_fill_follows_interpolate_background():
+    depth = np.array([[0.0, 3.0, 0.0, 0.0, 5.0, 0.0],   # before / between / after the valid pixels
+                      [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],   # no valid pixel, between valid rows
+                      [2.0, 0.0, 9.0, 0.0, 0.0, 4.0],
+                      [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])  # below the last valid row: copies it
+    filled = devkit_fill(depth)
+    assert filled[0].tolist() == [3.0, 3.0, 3.0, 3.0, 5.0, 5.0]  # gap between 3 and 5 takes the smaller
+    assert filled[1].tolist() == [0.0] * 6  # a hole row between valid rows stays a hole (the devkit's -1)
+    assert filled[2].tolist() == [2.0, 2.0, 9.0, 4.0, 4.0, 4.0]
+    assert filled[3].tolist() == filled[2].tolist()
+    top = devkit_fill(np.array([[0.0, 0.0], [0.0, 7.0]]))
+    assert top.tolist() == [[7.0, 7.0], [7.0, 7.0]]  # rows above the first valid row copy it
+
+
+def test_devkit_scores_are_those_of_the_saved_png(tmp_path):
+    from dataloaders.depth_io import read_depth_png, write_depth_png
+    pred = np.array([[0.0, 12.3456, 300.0], [np.nan, 1e-4, 80.0]], np.float32)
+    write_depth_png(tmp_path / "p.png", pred)
+    expected = devkit_fill(read_depth_png(tmp_path / "p.png"))
+    assert np.array_equal(as_devkit_scores(pred), expected)
+    assert expected[0, 2] == 65535 / 256  # clipped as the PNG clips
+    assert expected[0, 0] == expected[0, 1] == round(12.3456 * 256) / 256  # hole filled from its neighbour
+    assert expected[1, 0] == expected[1, 1] == 80.0  # NaN and 0.1 mm (stored as 0) are holes
+    tensor = as_devkit_scores(torch.from_numpy(pred)[None, None])
+    assert tensor.shape == (1, 1, 2, 3) and tensor.dtype == torch.float32
+    assert np.array_equal(tensor[0, 0].numpy(), expected.astype(np.float32))

@@ -14,7 +14,7 @@ from dataloaders import raw_loader
 from dataloaders.calibration import read_intrinsics
 from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png, write_intrinsics_txt, write_rgb
 from dataloaders.factory import build_dataset
-from dataloaders.kitti_loader import KittiDepth, LoaderConfig, choose_near_frames
+from dataloaders.kitti_loader import KittiDepth, LoaderConfig, choose_near_frames, translation_parallax_px
 from dataloaders.pose_estimator import PoseEstimator, PoseResult
 from dataloaders.raw_loader import (DepthFolder, KittiRawDrives, SequenceConfig,
                                     export_generic_folder_from_synthetic, n_val_frames, projection_tag)
@@ -41,8 +41,9 @@ class FakeEstimator:
 
 
 def plain(**overrides):
-    """No augmentation, so images can be compared with the files."""
-    return SequenceConfig(**{"hflip": False, "jitter": 0.0, **overrides})
+    """No augmentation, so images can be compared with the files; no near-duplicate guard, so the train
+    split is the split rule alone (the guard has tests of its own)."""
+    return SequenceConfig(**{"hflip": False, "jitter": 0.0, "val_guard": False, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -394,8 +395,11 @@ def test_static_pairs_are_skipped_and_reported(raw_root, cache, monkeypatch):
     assert not batch["pose_valid"].any() and not batch["pose_valid2"].any()
     assert torch.equal(batch["rgb_near"], batch["rgb"]) and torch.equal(batch["pose"], torch.eye(4).expand(6, 4, 4))
     off = KittiRawDrives(raw_root, "train", SequenceConfig(with_near=True, projection_cache_dir=cache,
-                                                           static_translation_m=0.0))
+                                                           static_parallax_px=0.0))
     assert bool(off[0]["pose_valid"]) and not bool(off[0]["pose_static"])
+    reference_rule = KittiRawDrives(raw_root, "train", SequenceConfig(with_near=True, projection_cache_dir=cache,
+                                                                      static_parallax_px=0.0, static_translation_m=0.1))
+    assert bool(reference_rule[0]["pose_static"]) and not bool(reference_rule[0]["pose_valid"])
     monkeypatch.setattr(PoseEstimator, "estimate", fake_estimate(T_moving))
     moving = KittiRawDrives(raw_root, "train", config)[3]
     assert bool(moving["pose_valid"]) and not bool(moving["pose_static"])
@@ -648,8 +652,10 @@ def test_real_raw_scans_load_project_and_train(tmp_path):
     link_tree([(f, drive / sub / f.name) for sub in ("image_02/data", "velodyne_points/data")
                for f in sorted((scans / sub).iterdir())[:3]])
     link_tree([(calib / name, drive.parent / name) for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt")])
+    # no near-duplicate guard: at ~0.25 m per frame both training frames predict the val frame's held-out
+    # points better than its own points do (test_real_slow_drive_guard_and_static_pairs tests the guard)
     config = SequenceConfig(with_near=True, near_window=1, crop_hw=(128, 384), projection_cache_dir=str(tmp_path / "c"),
-                            pose_cache_dir=str(tmp_path / "poses"))
+                            pose_cache_dir=str(tmp_path / "poses"), cameras=("image_02",), val_guard=False)
     ds = KittiRawDrives(tmp_path / "raw", "train", config, pose_estimator=PoseEstimator(method="sift"))
     assert [r.frame for r in ds.samples] == [0, 1]  # frame 2 is the val frame
     assert ds.project_all() == 2
@@ -676,8 +682,13 @@ def test_real_packnet_frames_through_the_generic_folder(tmp_path):
                for f in sorted((src / "proj_depth" / "velodyne" / "image_02").iterdir())])
     link_tree([(src / "image_02" / "cam.txt", root / "intrinsics.txt")])
     config = SequenceConfig(with_near=True, near_window=1, hflip=False, jitter=0.0)
-    ds = DepthFolder(root, "train", config, pose_estimator=PoseEstimator(method="sift"))
-    assert [s.name for s in ds.samples] == [f"{f:010d}" for f in range(6)]  # frame 6 is val
+    with pytest.warns(UserWarning, match="1 training frame"):
+        ds = DepthFolder(root, "train", config, pose_estimator=PoseEstimator(method="sift"))
+    # frame 6 is val; at 0.9 m per frame, copying frame 5's LiDAR still predicts frame 6's held-out points a
+    # little better than frame 6's own points do (RMSE 4.62 vs 4.82 m), so the guard leaves frame 5 out
+    assert [s.name for s in ds.samples] == [f"{f:010d}" for f in range(5)]
+    found = ds.near_duplicates[str(root)]
+    assert found["frames"] == ["0000000005"] and found["copy_rmse_m"][5] < found["own_rmse_m"] < found["copy_rmse_m"][4]
     sample = ds[3]
     assert sample["rgb"].shape == (3, 352, 1216)
     with np.load(src / "proj_depth" / "velodyne" / "image_02" / "0000000003.npz") as data:
@@ -693,3 +704,72 @@ def test_real_packnet_frames_through_the_generic_folder(tmp_path):
     assert -(near[0] - 3) * t[2] > 0.7 and abs(t[2]) < 1.1  # ~0.9 m per frame (OXTS)
     val = DepthFolder(root, "val", SequenceConfig())
     assert [s.name for s in val.samples] == ["0000000006"] and bool(val[0]["gt_is_heldout"])
+
+
+def test_real_slow_drive_guard_and_static_pairs(tmp_path):
+    """The 40 Udacity frames (the car slows from ~0.25 to ~0.09 m per frame): the frames just before the val
+    block are near-duplicates of it and are left out of training; a 9 cm pair is not static by parallax
+    (its points move ~4 px) although the reference's 0.1 m rule calls it static."""
+    scans, calib = realdata("udacity_sfnd_kitti") / "2011_09_26", realdata("packnet_kitti_tiny") / "2011_09_26"
+    drive = tmp_path / "raw" / "2011_09_26" / "2011_09_26_drive_udacity_sync"
+    link_tree([(f, drive / sub / f.name) for sub in ("image_02/data", "velodyne_points/data")
+               for f in sorted((scans / sub).iterdir())])
+    link_tree([(calib / name, drive.parent / name) for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt")])
+    config = SequenceConfig(cameras=("image_02",), projection_cache_dir=str(tmp_path / "c"))
+    with pytest.warns(UserWarning, match="near-duplicates of the first validation frame"):
+        train = KittiRawDrives(tmp_path / "raw", "train", config)
+    val = KittiRawDrives(tmp_path / "raw", "val", config)
+    assert [r.frame for r in val.samples] == [36, 37, 38, 39]  # ceil(0.1 * 40) = 4
+    found = train.near_duplicates[drive.name]
+    left_out = sorted(int(name.rsplit("/", 1)[1]) for name in found["frames"])
+    assert left_out == [33, 34, 35]  # copied onto frame 36: RMSE 1.65, 2.75, 3.07 m; its own points 3.62 m
+    assert [r.frame for r in train.samples] == list(range(33))
+    # the first frame kept no longer predicts the val frame's held-out points better than its own points do
+    assert found["copy_rmse_m"][left_out[0] - 1] >= found["own_rmse_m"] > max(found["copy_rmse_m"][f] for f in left_out)
+    unguarded = KittiRawDrives(tmp_path / "raw", "train", SequenceConfig(cameras=("image_02",), val_guard=False,
+                                                                         projection_cache_dir=str(tmp_path / "c")))
+    assert [r.frame for r in unguarded.samples] == list(range(36)) and unguarded.near_duplicates == {}
+
+    record = val.samples[2]  # frame 38; its PnP pose to frame 39
+    d, rgb = val.sparse_depth(record)[0], read_rgb(record.rgb_path)
+    K = np.asarray(record.K)
+    result = PoseEstimator(method="sift").estimate(rgb, d, read_rgb(record.frame_paths[39]), K)
+    assert result.success and 0.07 < np.linalg.norm(result.T[:3, 3]) < 0.1  # creeping at ~9 cm per frame
+    parallax = translation_parallax_px(d, K, result.T[:3, 3])
+    assert 2.0 < parallax < 8.0
+    assert not val.is_static_pair(result.T, d, K)  # default: 1 px of parallax
+    reference = KittiRawDrives(tmp_path / "raw", "val", SequenceConfig(cameras=("image_02",), static_translation_m=0.1,
+                                                                       projection_cache_dir=str(tmp_path / "c")))
+    assert reference.is_static_pair(result.T, d, K)
+    still = np.eye(4)
+    still[2, 3] = -0.01  # 1 cm: standing still, PnP noise
+    assert val.is_static_pair(still, d, K)
+
+
+def test_a_missing_default_camera_is_named_once(raw_root, cache):
+    import warnings
+    with pytest.warns(UserWarning, match="camera.*image_03 not found") as caught:
+        KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache))  # default cameras: image_02, image_03
+    assert sum("image_03 not found" in str(w.message) for w in caught) == len(DRIVES)  # one per drive folder
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # asked for image_02 only: nothing to say
+        KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache, cameras=("image_02",)))
+
+
+def test_val_guard_leaves_out_near_duplicates_of_the_val_block(raw_root, cache):
+    """On the miniature (64 x 224, ~1 m per frame) the frame before a drive's val block can predict the block's
+    first frame better than its own points: the guard leaves such frames out and names them."""
+    with pytest.warns(UserWarning, match="left out as near-duplicates"):
+        guarded = KittiRawDrives(raw_root, "train", SequenceConfig(projection_cache_dir=cache, cameras=("image_02",)))
+    unguarded = KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache, cameras=("image_02",)))
+    assert guarded.near_duplicates and unguarded.near_duplicates == {}
+    kept = {r.name for r in guarded.samples}
+    for drive, found in guarded.near_duplicates.items():
+        frames = sorted(frame_of(name) for name in found["frames"])
+        assert frames == list(range(frames[0], N_FRAMES - N_VAL))  # the run just before the val block
+        assert not kept & set(found["frames"])
+        assert all(found["copy_rmse_m"][f] < found["own_rmse_m"] for f in frames)
+        if frames[0] > 0:  # the walk stopped at a frame that is not a near-duplicate
+            assert found["copy_rmse_m"][frames[0] - 1] >= found["own_rmse_m"]
+    assert kept | {n for found in guarded.near_duplicates.values() for n in found["frames"]} == \
+        {r.name for r in unguarded.samples}

@@ -148,7 +148,8 @@ def test_real_kitti_raw_frames_train_one_step(tmp_path, capsys):
     result_dir = tmp_path / "runs"
     argv = cpu_args(raw, result_dir, "--data-layout", "kitti_raw", "-m", "sparse+photo", "--epochs", "1",
                     "-b", "2", "--cameras", "image_02", "--near-window", "1", "--vis-samples", "0",
-                    "--crop", "160", "608")  # bottom-centred crop of the 375 x 1242 frames: a cheap step
+                    "--crop", "160", "608",  # bottom-centred crop of the 375 x 1242 frames: a cheap step
+                    "--no-val-guard")  # 3 frames 0.25 m apart: both training frames are near-duplicates of the val frame
     assert main.main(argv) == 0
     run_dir = only_run_dir(result_dir)
     train = read_csv(run_dir / "train.csv")[-1]

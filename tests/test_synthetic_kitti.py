@@ -135,15 +135,20 @@ def test_same_seed_identical_bytes_any_worker_count(tiny, tmp_path):
     assert [k for k in a if a[k] != b[k]] == []
 
 
-def test_different_seed_different_scene(tiny, tmp_path):
+def test_different_seed_different_scene(tiny, tmp_path, capsys):
     cfg = sk.SyntheticConfig(n_drives=2, n_frames=12, height=40, width=128, seed=1, workers=1)
     out = tmp_path / "seed1"
-    sk.generate_dataset(out, cfg)
+    sk.generate_dataset(out, cfg, progress=True)
+    assert re.search(r"generating synthetic drives: 100%.*2/2", capsys.readouterr().err)  # the progress bar
     name = "2011_09_26/2011_09_26_drive_0001_sync/image_02/data/0000000000.png"
     assert (out / "kitti_raw" / name).read_bytes() != (tiny / "kitti_raw" / name).read_bytes()
 
 
 def test_ensure_reuses_cached_dataset(tiny, cache, monkeypatch):
+    assert sk.synthetic_dataset_status(cache, TINY) == (tiny, True)
+    folder, ready = sk.synthetic_dataset_status(cache, dataclasses.replace(TINY, seed=5))
+    assert not ready and folder.parent == cache and not folder.exists()
+
     def fail(*args, **kwargs):
         raise AssertionError("dataset regenerated although cached")
     monkeypatch.setattr(writer, "generate_dataset", fail)
