@@ -14,7 +14,8 @@ Conventions (docs/conventions.md), used by every function here:
 The intrinsics / pose helpers (``scale_intrinsics_pooled``, ``resize_intrinsics``,
 ``crop_intrinsics``, ``flip_intrinsics``, ``flip_pose``, ``invert_pose``, ``relative_pose``) accept a
 numpy array or a torch tensor, single (``3 x 3`` / ``4 x 4``) or batched (``N x 3 x 3`` /
-``N x 4 x 4``), return the same kind, and never modify their input.
+``N x 4 x 4``), return the same kind, and never modify their input. ``translation_parallax_px``
+(numpy) measures how far a pose's translation moves the points of a depth map (static pairs).
 """
 from __future__ import annotations
 
@@ -265,3 +266,35 @@ def relative_pose(T_wc_cur, T_wc_near) -> Array:
     """``T_{cur->near} = inv(T_wc_near) @ T_wc_cur`` from camera-to-world poses (4 x 4 or N x 4 x 4)."""
     T_wc_cur = _float_copy(T_wc_cur, "T_wc_cur", 4)
     return invert_pose(T_wc_near) @ T_wc_cur
+
+
+def translation_parallax_px(depth: np.ndarray, K: np.ndarray, translation) -> float:
+    """Median image motion (pixels) that a camera translation alone causes at the points of a depth map.
+
+    Rotation moves every pixel independently of its depth, so only the translation's share of the
+    motion carries depth information (parallax): the static-pair test of the loaders
+    (``LoaderConfig.static_parallax_px``).
+
+    Args:
+        depth: H x W metres of the current frame (0 = no point), e.g. its LiDAR (numpy).
+        K: 3 x 3 intrinsics of that image.
+        translation: 3-vector ``t`` of ``T_{cur->near}`` (metres): a point ``X`` of the current frame
+            is seen at ``X + t`` (rotation left out).
+    Returns:
+        the median over the points of ``|project(X + t) - project(X)|`` (a point carried behind the
+        camera counts as infinite motion); 0 without points.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
+    if v.size == 0:
+        return 0.0
+    K = np.asarray(K, dtype=np.float64)
+    z = depth[v, u]
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    tx, ty, tz = (float(c) for c in np.asarray(translation, dtype=np.float64).reshape(3))
+    z_near = z + tz
+    ahead = z_near > 1e-3
+    z_safe = np.where(ahead, z_near, 1.0)
+    du = K[0, 0] * (x + tx) / z_safe + K[0, 2] - u
+    dv = K[1, 1] * (y + ty) / z_safe + K[1, 2] - v
+    return float(np.median(np.where(ahead, np.hypot(du, dv), np.inf)))

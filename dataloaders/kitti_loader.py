@@ -33,7 +33,7 @@ from dataloaders.depth_io import read_depth_png, read_intrinsics_txt, read_rgb
 from dataloaders import transforms as T
 from dataloaders.sparsify import (HDL64E_ELEVATIONS_DEG, assign_beams_by_elevation, frame_rng,
                                   lidar_from_camera, parse_sparsify, sparsify_depth)
-from inverse_warp import flip_pose
+from inverse_warp import flip_pose, translation_parallax_px
 
 SPLITS = ("train", "val", "select", "test_completion")
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
@@ -66,7 +66,7 @@ class LoaderConfig:
             closest present frame of its side; at a sequence end both come from the one side that
             has frames, and a sample with a single neighbour gets ``pose_valid2`` False).
         static_parallax_px: a PnP pose whose translation moves the current frame's LiDAR points by
-            less than this median number of pixels (``translation_parallax_px``, full-size image)
+            less than this median number of pixels (``inverse_warp.translation_parallax_px``, full-size image)
             marks a static pair (the car stood still, or moved too little for its distance to the
             scene: no parallax to learn depth from): ``pose_valid`` False, ``rgb_near`` = ``rgb``,
             ``pose`` = identity and ``pose_static`` True. 0 disables the check. Relative to the scene,
@@ -415,37 +415,6 @@ class NearFrame:
     pose: np.ndarray
     valid: bool
     static: bool = False
-
-
-def translation_parallax_px(depth: np.ndarray, K: np.ndarray, translation: np.ndarray) -> float:
-    """Median image motion (pixels) that a camera translation alone causes at the points of a depth map.
-
-    Rotation moves every pixel independently of its depth, so only the translation's share of the
-    motion carries depth information (parallax).
-
-    Args:
-        depth: H x W metres of the current frame (0 = no point), e.g. its LiDAR.
-        K: 3 x 3 intrinsics of that image.
-        translation: 3-vector ``t`` of ``T_{cur->near}`` (metres): a point ``X`` of the current frame
-            is seen at ``X + t`` (rotation left out).
-    Returns:
-        the median over the points of ``|project(X + t) - project(X)|`` (a point carried behind the
-        camera counts as infinite motion); 0 without points.
-    """
-    depth = np.asarray(depth, dtype=np.float64)
-    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
-    if v.size == 0:
-        return 0.0
-    K = np.asarray(K, dtype=np.float64)
-    z = depth[v, u]
-    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
-    tx, ty, tz = (float(c) for c in np.asarray(translation, dtype=np.float64).reshape(3))
-    z_near = z + tz
-    ahead = z_near > 1e-3
-    z_safe = np.where(ahead, z_near, 1.0)
-    du = K[0, 0] * (x + tx) / z_safe + K[0, 2] - u
-    dv = K[1, 1] * (y + ty) / z_safe + K[1, 2] - v
-    return float(np.median(np.where(ahead, np.hypot(du, dv), np.inf)))
 
 
 def _closest(frames: list[int], target: int, frame: int) -> int | None:

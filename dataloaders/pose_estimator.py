@@ -23,6 +23,11 @@ Poses are computed on the **uncropped, unflipped** images with the full-image K.
 (``cx -= left``, ``cy -= top``), not the pose; a horizontal flip mirrors the pose, ``T' = F T F`` with
 ``F = diag(-1, 1, 1, 1)`` (``inverse_warp.flip_pose``). So one cached pose per frame pair serves every
 augmentation.
+
+Per-frame reuse: ``estimate`` is ``frame_features`` of each image (detection; for the current frame
+also the keypoints' depth lookup, which needs only its own LiDAR) followed by ``estimate_from_features``
+(matching, PnP, checks). A precompute that detects each frame once and reuses its ``FrameFeatures`` for
+all of its pairs (``dataloaders/pose_table.py``) therefore gets exactly the per-pair poses.
 """
 from __future__ import annotations
 

@@ -74,33 +74,36 @@ def row_result(row: dict) -> PoseResult:
                       n_matches=int(row["n_matches"]), n_inliers=int(row["n_inliers"]), reason=str(row["reason"]))
 
 
-def read_table_lines(path: Path) -> tuple[dict | None, list[dict], int]:
-    """(header or None, rows, bytes up to the end of the last complete line) of a table file.
+def read_table_lines(path: Path) -> tuple[dict | None, list[dict], int, int]:
+    """(header or None, rows, bytes up to the end of the last complete line, lines skipped) of a table file.
 
-    A partial last line (a killed writer) is left out; an unreadable complete line is skipped with a
-    warning (its pair then counts as missing).
+    A partial last line (a killed writer) is left out; an unreadable complete line, or one whose pose
+    is not finite (as ``PoseCache.get``: a NaN pose would silently void the photometric loss), is
+    skipped with a warning: its pair then counts as missing (recomputed).
     """
     data = path.read_bytes()
     complete = data.rfind(b"\n") + 1
     lines = data[:complete].splitlines()
     if not lines:
-        return None, [], 0
+        return None, [], 0, 0
     try:
         header = json.loads(lines[0])
     except ValueError:
         header = None
     if not isinstance(header, dict) or header.get("format") != TABLE_FORMAT:
         raise ValueError(f"{path} is not a pose table (first line is not its header)")
-    rows = []
+    rows, skipped = [], 0
     for number, line in enumerate(lines[1:], start=2):
         try:
             row = json.loads(line)
-            row_result(row)
+            if not np.all(np.isfinite(row_result(row).T)):
+                raise ValueError("non-finite pose")
         except (ValueError, KeyError, TypeError) as exc:
             warnings.warn(f"{path}: skipping unreadable line {number} ({exc})")
+            skipped += 1
             continue
         rows.append(row)
-    return header, rows, complete
+    return header, rows, complete, skipped
 
 
 def same_settings(header: dict, expected: dict) -> bool:
@@ -129,7 +132,7 @@ class PoseTableWriter:
         self.rows: dict[str, dict] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.is_file():
-            old_header, rows, complete = read_table_lines(self.path)
+            old_header, rows, complete, skipped = read_table_lines(self.path)
             if old_header is None:  # killed before its header line was complete
                 self.path.unlink()
             elif not same_settings(old_header, header):
@@ -138,17 +141,21 @@ class PoseTableWriter:
                                  "delete it to recompute it with these")
             else:
                 self.rows = {row["key"]: row for row in rows}
-                if complete < self.path.stat().st_size:  # cut a partial last line before appending
+                if skipped:  # rewrite without the bad lines, so readers stop warning about them
+                    self._rewrite(list(self.rows.values()))
+                elif complete < self.path.stat().st_size:  # cut a partial last line before appending
                     with open(self.path, "r+b") as handle:
                         handle.truncate(complete)
         if not self.path.is_file():
-            self._write_header()
+            self._rewrite([])
 
-    def _write_header(self) -> None:
+    def _rewrite(self, rows: list[dict]) -> None:
+        """The file as the header and ``rows``, atomically (temporary file + rename)."""
         fd, tmp_name = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "w") as handle:
                 handle.write(json.dumps(self.header, sort_keys=True) + "\n")
+                handle.write("".join(json.dumps(row) + "\n" for row in rows))
             os.replace(tmp_name, self.path)
         except BaseException:
             if os.path.exists(tmp_name):
@@ -231,7 +238,7 @@ class PoseTables:
         if not path.is_file():
             return None
         try:
-            header, rows, _ = read_table_lines(path)
+            header, rows, _, _ = read_table_lines(path)
         except (OSError, ValueError) as exc:
             warnings.warn(f"ignoring pose table {path}: {exc}")
             return None

@@ -310,8 +310,9 @@ class _SequenceDataset(FrameDataset):
         for sequence, found in list(self.near_duplicates.items())[:4]:
             frames, own = found["frames"], found["own_rmse_m"]
             best = min(found["copy_rmse_m"].values())
-            parts.append(f"{sequence}: {len(frames)} frame(s) {frames[0]}{' .. ' + frames[-1] if len(frames) > 1 else ''}"
-                         f" before {found['val_frame']} (copying one predicts its held-out points with RMSE "
+            span = frames[0] if len(frames) == 1 else f"{frames[0]} .. {frames[-1]}"
+            parts.append(f"{sequence}: {len(frames)} frame(s) {span} before {found['val_frame']} (copying one "
+                         f"predicts its held-out points with RMSE "
                          f"{best:.2f} m, its own points {own:.2f} m)")
         more = len(self.near_duplicates) - len(parts)
         n_frames = sum(len(found["frames"]) for found in self.near_duplicates.values())
@@ -458,7 +459,16 @@ class KittiRawDrives(_SequenceDataset):
         self.cache_dir = Path(cfg.projection_cache_dir) if cfg.projection_cache_dir else _default_cache_dir(self.root)
         self.drives = select_drives(find_raw_drives(self.root), cfg.drives, self.root)
         self.n_frames_without_scan = 0
+        self.missing_cameras: dict[str, list[str]] = {}  # drive -> cameras of cfg.cameras it lacks
         records = [r for drive in self.drives for r in self._list_drive(drive)]
+        if self.missing_cameras:
+            cameras = sorted({cam for found in self.missing_cameras.values() for cam in found})
+            kept = [cam for cam in cfg.cameras if cam not in cameras]
+            example = next(iter(self.missing_cameras))
+            warnings.warn(f"camera(s) {', '.join(cameras)} not found in {len(self.missing_cameras)} of "
+                          f"{len(self.drives)} drive(s) under {self.root} (e.g. {example}: no "
+                          f"{self.missing_cameras[example][0]}/data/*.png): those drives use the other camera(s)"
+                          + (f" (--cameras {' '.join(kept)} says so and silences this)" if kept else ""), stacklevel=2)
         self._finish_listing(records, f"{self.root} (drives {[d.name for d in self.drives]}, "
                                       f"cameras {list(cfg.cameras)})")
 
@@ -478,9 +488,7 @@ class KittiRawDrives(_SequenceDataset):
         missing = [cam for cam, frames in images.items() if not frames]
         images = {cam: frames for cam, frames in images.items() if frames}
         if missing and images:
-            warnings.warn(f"camera(s) {', '.join(missing)} not found in {drive.folder} (no {missing[0]}/data/*.png): "
-                          f"using {', '.join(images)} only (--cameras {' '.join(images)} says so and silences this)",
-                          stacklevel=3)
+            self.missing_cameras[drive.name] = missing
         # one split boundary per drive (over every camera), so both images of a frame share a split
         sample_frames = sorted({f for frames in images.values() for f in frames if f in scans})
         chosen, boundary = split_frames(sample_frames, self.split, cfg.val_fraction)

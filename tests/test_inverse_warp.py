@@ -358,3 +358,19 @@ def test_invert_and_relative_pose():
 def test_inside_image_bounds_are_outer_pixel_centres():
     pixels = torch.tensor([[0.0, -1e-6, 4.0, 4.0 + 1e-6], [0.0, 0.0, 2.0, 2.0]], dtype=DT).reshape(1, 2, 1, 4)
     assert inside_image(pixels, 3, 5).reshape(-1).tolist() == [True, False, True, False]
+
+
+def test_translation_parallax_is_the_median_image_motion_of_the_points():
+    from inverse_warp import translation_parallax_px
+    K = np.array([[100.0, 0, 0], [0, 100.0, 0], [0, 0, 1]])
+    depth = np.zeros((4, 60))
+    depth[0, 0] = 10.0  # the principal point: x = y = 0
+    depth[0, 50] = 10.0  # x = 5 m
+    # lateral 1 m: f * t / z = 10 px at both points
+    assert translation_parallax_px(depth, K, [1.0, 0, 0]) == pytest.approx(10.0)
+    # towards the scene by 2 m: 0 px at the principal point, 100 * 5 / 8 - 50 = 12.5 px off it
+    assert translation_parallax_px(depth, K, [0, 0, -2.0]) == pytest.approx(12.5 / 2)
+    depth[0, 40] = 20.0  # x = 8 m: 100 * 8 / 18 - 40 = 4.44 px, the median of 0, 4.44, 12.5
+    assert translation_parallax_px(depth, K, [0, 0, -2.0]) == pytest.approx(100 * 8 / 18 - 40)
+    assert translation_parallax_px(depth, K, [0, 0, -15.0]) == float("inf")  # two of three carried behind the camera
+    assert translation_parallax_px(np.zeros((3, 3)), K, [1.0, 0, 0]) == 0.0

@@ -170,8 +170,9 @@ def parse_name(name):
 
 
 def plain(**kwargs):
-    """Config without random augmentation."""
-    return LoaderConfig(**{"hflip": False, "jitter": 0.0, **kwargs})
+    """Config without random augmentation, and without the static-pair test: the miniature's depths are
+    codes of 1-70 m in a 40 x 72 image (f = 50 px), where FAKE_POSE moves the points by under 1 px."""
+    return LoaderConfig(**{"hflip": False, "jitter": 0.0, "static_parallax_px": 0.0, **kwargs})
 
 
 class FakeEstimator:

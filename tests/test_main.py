@@ -262,6 +262,14 @@ def _check_evaluation(run: Path, tmp_path: Path, capsys) -> None:
     assert len(list(pred_dir.glob("*.png"))) == len(dataset)
     gt_metrics = record["results"]["model"]["gt"]
     assert gt_metrics["n_images"] == len(dataset) and gt_metrics["rmse"] > 0
+    # the reported metrics are the devkit's on the saved PNGs (read back, holes filled its way)
+    from metrics import MetricAccumulator, devkit_fill
+    on_files = MetricAccumulator()
+    for index, record_ in enumerate(dataset.samples):
+        saved = read_depth_png(pred_dir / Path(record_.rgb_path).name)
+        on_files.add(devkit_fill(saved), dataset[index]["gt"][0].numpy())
+    for key in ("rmse", "mae", "irmse", "imae"):
+        assert on_files.mean()[key] == pytest.approx(gt_metrics[key], rel=1e-6), key
 
 
 def _check_test_submission(run: Path, root: Path, tmp_path: Path) -> None:
@@ -432,8 +440,8 @@ def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
     sparse[::4, ::3] = 12.0
     write_depth_png(tmp_path / "a_lidar.png", sparse)
     out = tmp_path / "out"
-    assert main.main(["--predict", str(ckpt), "--rgb", str(tmp_path / "a.png"), "--sparse", str(tmp_path / "a_lidar.png"),
-                      "--out", str(out), "--color-bar", "--cpu"]) == 0
+    assert main.main(["--predict", str(ckpt), "--rgb", str(tmp_path / "a.png"),
+                      "--sparse", str(tmp_path / "a_lidar.png"), "--out", str(out), "--color-bar", "--cpu"]) == 0
     printed = capsys.readouterr().out
     assert "no --intrinsics" in printed and "colour 0-12 m" in printed
     assert read_depth_png(out / "a_depth.png").shape == (24, 40)
@@ -474,3 +482,19 @@ def test_data_setup_says_whether_it_generates_or_reuses(tmp_path, monkeypatch, c
         out = capsys.readouterr().out
         assert expected in out and str(tmp_path / "set") in out
     assert calls == [True, False]  # a progress bar only while generating
+
+
+def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
+    results = tmp_path / "results"
+    assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
+                               "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--crop", "32", "64",
+                               "--no-tensorboard", "--run-name", "crop", "--final-eval")) == 0
+    out = capsys.readouterr().out
+    record = json.loads((results / "crop" / "eval_select.json").read_text())
+    assert record["image_size"] == "32 x 64 pixels" and "devkit metrics on select, 32 x 64 pixels" in out
+    evaluate_argv = ["--evaluate", str(results / "crop" / "best.pth"), "-w", "0", "--no-progress", "--cpu",
+                     "--max-val-samples", "2"]
+    assert main.main(evaluate_argv) == 0
+    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 64 pixels"
+    assert main.main(evaluate_argv + ["--crop", "32", "96"]) == 0  # given explicitly: wins
+    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 96 pixels"

@@ -64,7 +64,7 @@ def table_rows(cache_dir):
 @pytest.mark.parametrize("method", ["sift", "orb"])
 def test_reused_features_give_exactly_the_per_pair_poses(synthetic_root, tmp_path, method):
     dataset = photo_set(synthetic_root, tmp_path / "poses", pose_method=method)
-    (group, indices), = group_samples(dataset).items()
+    (_, indices), = group_samples(dataset).items()
     assert len(indices) == 6 and [dataset.samples[i].frame for i in indices] == list(range(5, 11))
     chunk, = plan_chunks(dataset, indices, set(), chunk_frames=len(indices))
     results, stats = compute_chunk(dataset, dataset._get_pose_estimator(), chunk)
@@ -254,3 +254,20 @@ def test_real_frames_tables_equal_the_per_pair_path(tmp_path):
             row = rows[dataset.pair_key(record, near)]
             expected = per_pair_result(dataset, record, near)
             assert np.array_equal(np.array(row["T"]).reshape(4, 4), expected.T) and row["n_inliers"] == expected.n_inliers
+
+
+def test_non_finite_or_garbled_table_lines_count_as_missing(synthetic_root, tmp_path):
+    cache_dir = tmp_path / "poses"
+    precompute_tables(photo_set(synthetic_root, cache_dir), progress=False, log=lambda m: None)
+    (path,) = (cache_dir / TABLE_DIR).glob("*.jsonl")
+    lines = path.read_text().splitlines(keepends=True)
+    bad = json.loads(lines[1])
+    bad["T"][3] = float("nan")
+    lines[1] = json.dumps(bad) + "\n"
+    lines[2] = "{not json\n"
+    path.write_text("".join(lines))
+    with pytest.warns(UserWarning, match="skipping unreadable line"):
+        summary = precompute_tables(photo_set(synthetic_root, cache_dir), progress=False, log=lambda m: None)
+    assert summary["computed"] == 2 and summary["missing"] == 0  # both pairs solved again
+    header, rows, _, skipped = read_table_lines(path)  # and the bad lines are gone
+    assert skipped == 0 and len(rows) == 36 and header["method"] == "sift"

@@ -14,11 +14,11 @@ from dataloaders import raw_loader
 from dataloaders.calibration import read_intrinsics
 from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png, write_intrinsics_txt, write_rgb
 from dataloaders.factory import build_dataset
-from dataloaders.kitti_loader import KittiDepth, LoaderConfig, choose_near_frames, translation_parallax_px
+from dataloaders.kitti_loader import KittiDepth, LoaderConfig, choose_near_frames
 from dataloaders.pose_estimator import PoseEstimator, PoseResult
 from dataloaders.raw_loader import (DepthFolder, KittiRawDrives, SequenceConfig,
                                     export_generic_folder_from_synthetic, n_val_frames, projection_tag)
-from inverse_warp import flip_pose
+from inverse_warp import flip_pose, translation_parallax_px
 from metrics import MetricAccumulator, compute_depth_metrics
 from tests.conftest import realdata
 
@@ -748,9 +748,10 @@ def test_real_slow_drive_guard_and_static_pairs(tmp_path):
 
 def test_a_missing_default_camera_is_named_once(raw_root, cache):
     import warnings
-    with pytest.warns(UserWarning, match="camera.*image_03 not found") as caught:
-        KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache))  # default cameras: image_02, image_03
-    assert sum("image_03 not found" in str(w.message) for w in caught) == len(DRIVES)  # one per drive folder
+    with pytest.warns(UserWarning, match="camera.*image_03 not found in 2 of 2 drive") as caught:
+        ds = KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache))  # default cameras: image_02, image_03
+    assert sum("image_03 not found" in str(w.message) for w in caught) == 1  # one warning for the dataset
+    assert "--cameras image_02" in str(caught[0].message) and ds.missing_cameras == {d: ["image_03"] for d in DRIVES}
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # asked for image_02 only: nothing to say
         KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache, cameras=("image_02",)))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,15 @@ def test_scaffold_run_evaluate_predict_and_fine_tune_from_its_weights(tiny_root,
                       "--intrinsics", str(_k_file(tmp_path)), "--out", str(tmp_path / "pred"), "--cpu"]) == 0
     depth = read_depth_png(tmp_path / "pred" / "frame_depth.png")
     assert depth.shape == sparse.shape and (depth > 0).all()
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import export_checkpoint
+    slim = tmp_path / "slim.pth"
+    assert export_checkpoint.main([str(best), str(slim), "--note", "tiny synthetic"]) == 0
+    state = torch.load(slim, map_location="cpu", weights_only=True)
+    assert "optimizer" not in state and state["note"] == "tiny synthetic" and "data_folder" in state["trained_on"]
+    assert main.main(["--evaluate", str(slim), "--data-folder", str(tiny_root), "--eval-out", str(tmp_path / "e2"),
+                      "--no-progress", "--max-val-samples", "2", "--cpu"]) == 0
 
     capsys.readouterr()
     tune = tiny_args(tiny_root, result_dir, "-m", "sparse+photo", "--init-from", str(best), "--epochs", "1",

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The shipped checkpoint (checkpoints/s2d_real_d_ipbasic.pth), recorded as a script.
+#
+#   bash scripts/train_real_checkpoint.sh [SHARED_REALDATA] [WORK_DIR]
+#
+# Data: the 40 real KITTI raw frames of ../shared/realdata/udacity_sfnd_kitti (image_02 + Velodyne
+# scans; the same day's calibration from ../shared/realdata/packnet_kitti_tiny/2011_09_26). No ground
+# truth is used: scripts/accumulate_lidar.py builds the targets from the drive's own neighbouring scans
+# (PnP poses, photometric + outlier checks), frames 36-39 are the val split. The network is the paper's
+# ResNet-18 encoder-decoder, depth only, refining the IP-Basic fill (--scaffold ipbasic), trained with
+# an L1 loss against those targets. It is then scored on the real frames with semi-dense GT
+# (../shared/realdata/kitti_dc_gt, evaluation only) beside nearest fill and IP-Basic.
+# Convergence rule: val RMSE of the last quarter of the epochs within 3 % of each other (printed).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+REAL=${1:-../shared/realdata}
+WORK=${2:-results/real_checkpoint}
+PY=${PYTHON:-.venv/bin/python}
+EPOCHS=${EPOCHS:-16}
+
+RAW="$WORK/raw/2011_09_26"
+DRIVE="$RAW/2011_09_26_drive_0001_sync"
+mkdir -p "$DRIVE"
+for name in calib_cam_to_cam.txt calib_velo_to_cam.txt; do
+  ln -sfn "$(realpath "$REAL/packnet_kitti_tiny/2011_09_26/$name")" "$RAW/$name"
+done
+for name in image_02 velodyne_points; do
+  ln -sfn "$(realpath "$REAL/udacity_sfnd_kitti/2011_09_26/$name")" "$DRIVE/$name"
+done
+
+if [ ! -f "$WORK/targets/accumulation.json" ]; then
+  "$PY" scripts/accumulate_lidar.py --drive "$DRIVE" --out "$WORK/targets" --window 5 --val-frames 4 --workers 2
+fi
+
+LAST="$WORK/runs/real_d_ipbasic/last.pth"
+if [ -f "$LAST" ]; then
+  "$PY" main.py --resume "$LAST" --no-progress
+else
+  "$PY" main.py --data-folder "$WORK/targets" --val full -m dense -i d -l 18 --width 16 --scaffold ipbasic \
+    --criterion l1 --crop 256 1216 --lr 2e-3 --lr-step 8 -b 4 --epochs "$EPOCHS" --threads 2 -w 0 \
+    --result-dir "$WORK/runs" --run-name real_d_ipbasic --no-progress --vis-samples 1
+fi
+
+"$PY" - "$WORK/runs/real_d_ipbasic/val.csv" <<'EOF'
+import csv, sys
+rows = list(csv.DictReader(open(sys.argv[1])))
+rmse = [float(r["rmse"]) for r in rows]
+tail = rmse[-max(2, len(rmse) // 4):]
+spread = (max(tail) - min(tail)) / min(tail)
+print(f"val RMSE per epoch (mm): {', '.join(f'{x:.0f}' for x in rmse)}")
+print(f"last quarter ({len(tail)} epochs): spread {100 * spread:.1f} % -> {'converged' if spread < 0.03 else 'NOT converged'} (rule: < 3 %)")
+EOF
+
+"$PY" scripts/evaluate_real.py "$WORK/runs/real_d_ipbasic/best.pth" --data-folder "$REAL/kitti_dc_gt" --out "$WORK"

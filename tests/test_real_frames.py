@@ -1,0 +1,63 @@
+"""The shipped checkpoint on real KITTI frames (skips when ../shared/realdata is absent)."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import main
+from tests.conftest import realdata
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "checkpoints" / "real_kitti_rgbd_ipbasic.pth"
+sys.path.insert(0, str(REPO / "scripts"))
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_shipped_checkpoint_is_small_and_weights_only():
+    assert SHIPPED.is_file() and SHIPPED.stat().st_size <= 20e6
+    state = torch.load(SHIPPED, map_location="cpu", weights_only=True)
+    assert set(state) >= {"model", "model_config", "note", "trained_on"} and "optimizer" not in state
+    assert state["model_config"]["scaffold"] == "ipbasic" and state["model_config"]["modality"] == "rgbd"
+    assert "crop" not in state["args"] and "data_folder" not in state["args"]  # nothing to inherit
+
+
+def test_shipped_checkpoint_on_the_real_frames_with_semi_dense_gt():
+    """Measured when shipped (docs/results/real/real_frames.md): within a hair of IP-Basic or better, and not
+    the scaffold itself; a regression in the network, the fill or the loader moves these numbers."""
+    import evaluate_real
+    data = realdata("kitti_dc_gt")
+    for val in ("full", "select"):
+        results = evaluate_real.evaluate_split([SHIPPED], data, val, threads=1)
+        model, ip_basic = results[SHIPPED.stem], results["ip_basic"]
+        assert model["n_images"] == 2 and all(math.isfinite(model[k]) for k in ("rmse", "mae", "irmse", "imae"))
+        assert model["rmse"] <= 1.01 * ip_basic["rmse"] and model["mae"] <= 1.03 * ip_basic["mae"]
+        assert model["rmse"] < 0.75 * results["nearest"]["rmse"]
+        assert model["rmse"] != ip_basic["rmse"]
+
+
+def test_predict_on_a_real_raw_frame_agrees_with_its_lidar(tmp_path):
+    """--predict with the shipped weights on a real frame the network never saw in training
+    (udacity frame 39, the val block), the LiDAR projected with the same day's calibration."""
+    from dataloaders.calibration import image_size, velo_to_image
+    from dataloaders.depth_io import read_depth_png, write_depth_png
+    from dataloaders.velodyne import load_velodyne_bin, project_velodyne
+    frames, calib = realdata("udacity_sfnd_kitti") / "2011_09_26", realdata("packnet_kitti_tiny") / "2011_09_26"
+    cam_to_cam = calib / "calib_cam_to_cam.txt"
+    P = velo_to_image(cam_to_cam, calib / "calib_velo_to_cam.txt", "image_02")
+    sparse = project_velodyne(load_velodyne_bin(frames / "velodyne_points" / "data" / "0000000039.bin"), P,
+                              image_size(cam_to_cam, "image_02"))
+    write_depth_png(tmp_path / "lidar.png", sparse)
+    rgb = frames / "image_02" / "data" / "0000000039.png"
+    assert main.main(["--predict", str(SHIPPED), "--rgb", str(rgb), "--sparse", str(tmp_path / "lidar.png"),
+                      "--intrinsics", str(cam_to_cam), "--out", str(tmp_path / "out"), "--cpu"]) == 0
+    depth = read_depth_png(tmp_path / "out" / "0000000039_depth.png")
+    lidar = read_depth_png(tmp_path / "lidar.png")
+    valid = lidar > 0
+    assert depth.shape == lidar.shape and (depth > 0).all()
+    assert np.median(np.abs(depth[valid] - lidar[valid])) < 0.1  # metres (the quick-start net: 3.3 m)
