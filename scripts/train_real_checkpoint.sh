@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The shipped checkpoint (checkpoints/s2d_real_d_ipbasic.pth), recorded as a script.
+# The shipped checkpoint (checkpoints/real_kitti_rgbd_ipbasic.pth), recorded as a script.
 #
 #   bash scripts/train_real_checkpoint.sh [SHARED_REALDATA] [WORK_DIR]
 #
@@ -7,7 +7,7 @@
 # scans; the same day's calibration from ../shared/realdata/packnet_kitti_tiny/2011_09_26). No ground
 # truth is used: scripts/accumulate_lidar.py builds the targets from the drive's own neighbouring scans
 # (PnP poses, photometric + outlier checks), frames 36-39 are the val split. The network is the paper's
-# ResNet-18 encoder-decoder, depth only, refining the IP-Basic fill (--scaffold ipbasic), trained with
+# ResNet-18 encoder-decoder (width 16, rgbd), refining the IP-Basic fill (--scaffold ipbasic), trained with
 # an L1 loss against those targets. It is then scored on the real frames with semi-dense GT
 # (../shared/realdata/kitti_dc_gt, evaluation only) beside nearest fill and IP-Basic.
 # Convergence rule: val RMSE of the last quarter of the epochs within 3 % of each other (printed).
@@ -16,7 +16,7 @@ cd "$(dirname "$0")/.."
 REAL=${1:-../shared/realdata}
 WORK=${2:-results/real_checkpoint}
 PY=${PYTHON:-.venv/bin/python}
-EPOCHS=${EPOCHS:-16}
+EPOCHS=${EPOCHS:-8}  # the shipped weights: best val epoch (3) of this run
 
 RAW="$WORK/raw/2011_09_26"
 DRIVE="$RAW/2011_09_26_drive_0001_sync"
@@ -32,16 +32,16 @@ if [ ! -f "$WORK/targets/accumulation.json" ]; then
   "$PY" scripts/accumulate_lidar.py --drive "$DRIVE" --out "$WORK/targets" --window 5 --val-frames 4 --workers 2
 fi
 
-LAST="$WORK/runs/real_d_ipbasic/last.pth"
+LAST="$WORK/runs/real_rgbd_ipbasic/last.pth"
 if [ -f "$LAST" ]; then
   "$PY" main.py --resume "$LAST" --no-progress
 else
-  "$PY" main.py --data-folder "$WORK/targets" --val full -m dense -i d -l 18 --width 16 --scaffold ipbasic \
+  "$PY" main.py --data-folder "$WORK/targets" --val full -m dense -i rgbd -l 18 --width 16 --scaffold ipbasic \
     --criterion l1 --crop 256 1216 --lr 2e-3 --lr-step 8 -b 4 --epochs "$EPOCHS" --threads 2 -w 0 \
-    --result-dir "$WORK/runs" --run-name real_d_ipbasic --no-progress --vis-samples 1
+    --result-dir "$WORK/runs" --run-name real_rgbd_ipbasic --no-progress --vis-samples 1
 fi
 
-"$PY" - "$WORK/runs/real_d_ipbasic/val.csv" <<'EOF'
+"$PY" - "$WORK/runs/real_rgbd_ipbasic/val.csv" <<'EOF'
 import csv, sys
 rows = list(csv.DictReader(open(sys.argv[1])))
 rmse = [float(r["rmse"]) for r in rows]
@@ -51,4 +51,6 @@ print(f"val RMSE per epoch (mm): {', '.join(f'{x:.0f}' for x in rmse)}")
 print(f"last quarter ({len(tail)} epochs): spread {100 * spread:.1f} % -> {'converged' if spread < 0.03 else 'NOT converged'} (rule: < 3 %)")
 EOF
 
-"$PY" scripts/evaluate_real.py "$WORK/runs/real_d_ipbasic/best.pth" --data-folder "$REAL/kitti_dc_gt" --out "$WORK"
+"$PY" scripts/export_checkpoint.py "$WORK/runs/real_rgbd_ipbasic/best.pth" "$WORK/real_kitti_rgbd_ipbasic.pth" \
+  --note "trained by scripts/train_real_checkpoint.sh on the self-made targets of the real udacity_sfnd_kitti drive"
+"$PY" scripts/evaluate_real.py "$WORK/real_kitti_rgbd_ipbasic.pth" --data-folder "$REAL/kitti_dc_gt" --out "$WORK"
