@@ -465,7 +465,10 @@ def init_distributed(force_cpu: bool) -> DistContext:
 
 
 def shutdown_distributed() -> None:
-    """Destroy the process group (its backend threads end here, not at interpreter exit)."""
+    """Destroy the process group: its gloo threads end here, not at interpreter exit (when nothing else, e.g.
+    a DDP wrapper, still holds the group). The group is freed under the GIL, so no tensor of a collective
+    may have been dropped by its Python caller yet: a gloo worker would then need the GIL to free it, and
+    the teardown deadlocks (``Trainer.comm_tensor`` keeps the trainer's own tensors alive)."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
 

@@ -521,9 +521,12 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     if args.min_depth < 0:
         raise ValueError(f"--min-depth must be >= 0 (metres), got {args.min_depth}")
-    for name in ("jitter", "dropout", "val_fraction", "holdout_fraction"):
+    for name in ("jitter", "dropout"):
         if not 0.0 <= getattr(args, name) < 1.0:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(args, name)}")
+    for name in ("val_fraction", "holdout_fraction"):  # check_layout narrows them to (0, 1) where they are used
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1), got {getattr(args, name)}")
     for name in ("lr_gamma", "vis_max_depth", "ply_max_depth"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")

@@ -182,6 +182,7 @@ class Trainer:
         self.run_lock: helper.RunLock | None = None  # a new run's folder (run_training locks a resumed one)
         self.stop: helper.GracefulInterrupt | None = None
         self.stop_now = False  # stop agreed by every process (set at step boundaries)
+        self._comm: dict[str, torch.Tensor] = {}  # the tensors of this process's own collectives (comm_tensor)
         self.vis_max_depth = args.vis_max_depth
         if resume_state is not None:
             self._restore(resume_state)
@@ -451,9 +452,27 @@ class Trainer:
     def reduce_counts(self, counts: torch.Tensor) -> list[float]:
         """Sums of ``counts`` (float64 vector) over the processes."""
         if self.ctx.distributed:
-            counts = counts.to(self.device)
+            counts = self.comm_tensor("counts", counts.tolist(), torch.float64)
             dist.all_reduce(counts)
         return counts.cpu().tolist()
+
+    def comm_tensor(self, name: str, values: list[float], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The tensor of one of the trainer's collectives, filled with ``values``: one per ``name`` for the
+        trainer's lifetime, never a fresh temporary. A gloo worker thread drops its reference to a finished
+        collective's tensors a moment after the caller has its result; were the caller's tensor already gone,
+        that last drop would need the GIL, which deadlocks a process-group teardown run under the GIL
+        (rare hangs at the end of torchrun runs) and aborts at interpreter exit."""
+        tensor = self._comm.get(name)
+        if tensor is None or tensor.numel() != len(values) or tensor.dtype != dtype:
+            tensor = self._comm[name] = torch.zeros(len(values), dtype=dtype, device=self.device)
+        tensor.copy_(torch.tensor(values, dtype=dtype))
+        return tensor
+
+    def release_process_group(self) -> None:
+        """End the process group while the trainer (and its collectives' tensors) is alive: drop the DDP
+        wrapper (its reducer holds the group), then destroy the group, whose gloo threads end here."""
+        self.model = self.net
+        helper.shutdown_distributed()
 
     def process_batch(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
@@ -477,7 +496,7 @@ class Trainer:
         finite = bool(torch.isfinite(total.detach()))
         stop = bool(self.stop is not None and self.stop.requested)
         if self.ctx.distributed:  # every process must skip together, and stop together
-            flags = torch.tensor([float(not finite), float(stop)], device=self.device)
+            flags = self.comm_tensor("step_flags", [float(not finite), float(stop)])
             dist.all_reduce(flags, op=dist.ReduceOp.MAX)
             finite, stop = flags[0].item() == 0, flags[1].item() > 0
         self.stop_now = stop
@@ -640,7 +659,7 @@ class Trainer:
         """Whether any process was asked to stop (all processes agree)."""
         stop = bool(self.stop is not None and self.stop.requested)
         if self.ctx.distributed:
-            flag = torch.tensor([float(stop)], device=self.device)
+            flag = self.comm_tensor("stop", [float(stop)])
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             stop = flag.item() > 0
         self.stop_now = stop
@@ -695,6 +714,7 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
     ctx = helper.init_distributed(args.cpu)
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
+    trainer = None
     try:
         try:
             check_sync_bn(args, ctx, options.explicit_options(argv))
@@ -709,7 +729,10 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
             print(f"main.py: error: {exc}", file=sys.stderr, flush=True)
             return 1
         finally:
-            helper.shutdown_distributed()
+            if trainer is not None:
+                trainer.release_process_group()  # the group ends before the trainer's collective tensors
+            else:
+                helper.shutdown_distributed()
         if code == 0 and args.final_eval and ctx.is_main:
             code = run_final_evaluation(trainer.run_dir / "best.pth", args)
         return code

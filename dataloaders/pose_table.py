@@ -480,7 +480,9 @@ def precompute_tables(dataset, workers: int = 1, chunk_frames: int = 32, progres
                 for chunk in chunks:
                     record(*_timed_chunk(dataset, estimator, chunk))
             else:
-                with multiprocessing.get_context().Pool(min(workers, len(chunks)), initializer=_init_worker,
+                # spawn, not fork: a forked child inherits OpenCV's and OpenMP's thread pools half-alive and
+                # can deadlock in its first parallel call (seen as a hang of the worker test under load)
+                with multiprocessing.get_context("spawn").Pool(min(workers, len(chunks)), initializer=_init_worker,
                                                         initargs=(dataset, estimator)) as pool:
                     for done in pool.imap_unordered(_worker_chunk, chunks):
                         record(*done)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -239,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     from dataloaders.depth_io import write_depth_png
     drive, date = args.drive.name, args.drive.parent.name
     stats = []
-    with ProcessPoolExecutor(args.workers) if args.workers > 1 else _Inline() as pool:
+    spawn = multiprocessing.get_context("spawn")  # fork can deadlock in OpenCV's inherited thread pool
+    with ProcessPoolExecutor(args.workers, mp_context=spawn) if args.workers > 1 else _Inline() as pool:
         for result in tqdm(pool.map(accumulate_frame, jobs), total=len(jobs), desc="accumulate"):
             f = result.pop("frame")
             split = splits[f]

@@ -39,6 +39,7 @@ def _ddp_worker(rank: int, port: int, argv: list[str], out_dir: str) -> None:
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
     ctx = helper.init_distributed(force_cpu=True)
+    trainer = None
     try:
         trainer = Trainer(options.parse_args(argv), ctx)
         exit_code = trainer.train()
@@ -46,15 +47,21 @@ def _ddp_worker(rank: int, port: int, argv: list[str], out_dir: str) -> None:
         gathered = [torch.zeros_like(flat) for _ in range(WORLD_SIZE)]
         dist.all_gather(gathered, flat)
         trainer.sampler.set_epoch(0)
-        indices = [index for _, index in trainer.sampler]
-        all_indices = [None] * WORLD_SIZE
-        dist.all_gather_object(all_indices, indices)
+        indices = torch.tensor([index for _, index in trainer.sampler])
+        all_indices = [torch.zeros_like(indices) for _ in range(WORLD_SIZE)]
+        dist.all_gather(all_indices, indices)  # tensors that outlive the process group (Trainer.comm_tensor)
         if rank == 0:
             torch.save({"exit_code": exit_code, "max_param_diff": (gathered[1] - gathered[0]).abs().max().item(),
-                        "indices": all_indices, "step": trainer.global_step, "run_dir": str(trainer.run_dir)},
-                       Path(out_dir) / "result.pt")
+                        "indices": [i.tolist() for i in all_indices], "step": trainer.global_step,
+                        "run_dir": str(trainer.run_dir)}, Path(out_dir) / "result.pt")
     finally:
-        helper.shutdown_distributed()
+        if trainer is not None:
+            trainer.release_process_group()
+            assert trainer.comm_tensor("stop", [0.0]) is trainer.comm_tensor("stop", [1.0])  # one tensor, reused
+            torch.save({"gloo_threads": _gloo_threads() if Path("/proc/self/task").is_dir() else []},
+                       Path(out_dir) / f"released_{rank}.pt")
+        else:
+            helper.shutdown_distributed()
 
 
 def _gloo_threads() -> list[str]:
@@ -113,6 +120,8 @@ def test_ddp_two_gloo_processes_stay_in_sync(tiny_root, tmp_path):
     assert [p.name for p in results.iterdir()] == ["ddp"]  # I/O on rank 0 only
     state = torch.load(results / "ddp" / "last.pth", weights_only=True)
     assert state["world_size"] == WORLD_SIZE and state["next_epoch"] == 1
+    for rank in range(WORLD_SIZE):  # the group ended in release_process_group, with the trainer still alive
+        assert torch.load(tmp_path / f"released_{rank}.pt", weights_only=True)["gloo_threads"] == []
 
 
 def test_torchrun_command_line(tiny_root, tmp_path):

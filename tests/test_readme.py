@@ -6,6 +6,7 @@ to the README's). CI's ``.ci/run`` must hold the README's test command verbatim.
 """
 from __future__ import annotations
 
+import argparse
 import importlib
 import re
 import shlex
@@ -113,8 +114,7 @@ def test_readme_command_parses(command: Command, capsys):
         if program.endswith(".sh"):
             raise AssertionError(f"README line {command.line}: run shell scripts with bash, not python")
         module = importlib.import_module(program[:-3].replace("/", "."))
-        assert hasattr(module, "parse_args"), f"{program} has no parse_args(argv) for this test to check with"
-        _parse(module.parse_args, args, command, capsys)
+        _parse(lambda argv: _parse_only(module.main, argv), args, command, capsys)
     elif program == "python3.11":
         assert args == ["-m", "venv", ".venv"], command.text
     elif program == ".venv/bin/pip":
@@ -129,6 +129,29 @@ def test_readme_command_parses(command: Command, capsys):
         assert args[0] == "--logdir", command.text
     else:
         raise AssertionError(f"README line {command.line}: this test does not know how to check {program!r}")
+
+
+class _Parsed(Exception):
+    """Raised once a script's argument parser has accepted the arguments: the script goes no further."""
+
+
+def _parse_only(script_main, argv: list[str]) -> None:
+    """Run ``script_main(argv)`` up to its argument parsing: its own parser (however it is built) checks
+    ``argv``, then ``_Parsed`` stops the script before it does any work."""
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        original(self, args, namespace)
+        raise _Parsed
+
+    argparse.ArgumentParser.parse_args = parse_then_stop
+    try:
+        script_main(argv)
+    except _Parsed:
+        return
+    finally:
+        argparse.ArgumentParser.parse_args = original
+    raise AssertionError(f"{script_main.__module__}.main returned without parsing its arguments")
 
 
 def _parse(parse_args, args: list[str], command: Command, capsys) -> None:
@@ -153,13 +176,21 @@ def tiny_set(tmp_path_factory) -> Path:
     return ensure_synthetic_dataset(tmp_path_factory.getbasetemp() / "s2d_raw_cache", SyntheticConfig(**TINY_RAW))
 
 
+INPUT_OPTIONS = ("--data-folder", "--raw-folder", "--evaluate", "--predict", "--resume", "--init-from", "--rgb",
+                 "--sparse", "--intrinsics")
+
+
 def _cheap(command: Command) -> bool:
-    """main.py jobs and the rig-folder script on paths a user has (relative ones, no ../shared, no
-    /data); torchrun, the generators and the studies are only parsed."""
+    """main.py jobs and the rig-folder script on paths a user has: relative ones (no ../shared, no /data)
+    whose inputs exist once the README's earlier commands ran (the rig folder, the quick start's run);
+    torchrun, the generators, the studies and commands on placeholders are only parsed."""
     program, args = command.program()
     if command.tokens[0] != PYTHON or program not in ("main.py", "scripts/make_generic_folder.py"):
         return False
-    return "--help" not in args and not any(a.startswith(("/", "..")) for a in args)
+    if "--help" in args or any(a.startswith(("/", "..")) for a in args):
+        return False
+    inputs = [args[i + 1] for i, a in enumerate(args[:-1]) if a in INPUT_OPTIONS]
+    return all(Path(path).exists() for path in inputs)
 
 
 def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch, one_thread):

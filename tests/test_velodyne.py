@@ -147,3 +147,9 @@ def test_matches_synthetic_generator_velodyne_raw(tmp_path):
         theirs = read_depth_png(png)
         np.testing.assert_array_equal(ours > 0, theirs > 0)
         np.testing.assert_allclose(ours[ours > 0], theirs[theirs > 0], atol=0.5 / 256 + 1e-6)
+
+
+def test_cli_help_keeps_the_example_on_two_lines(capsys):
+    with pytest.raises(SystemExit):
+        velodyne_to_depth.parse_args(["--help"])
+    assert "--calib-dir DATE_DIR \\\n        --camera image_02 --out OUT_DIR" in capsys.readouterr().out
