@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import helper
+import visualize
 from model import DepthCompletionNet
 from wiring import InputError, load_model, predict_batch
 
@@ -141,16 +141,16 @@ def run_predict(args: Namespace) -> int:
         depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device)
         write_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
-        colour = helper.colorize_depth(depth, max_depth, args.colormap)
-        helper.save_image(out / f"{stem}_depth_color.png",
-                          helper.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
+        colour = visualize.colorize_depth(depth, max_depth, args.colormap)
+        visualize.save_image(out / f"{stem}_depth_color.png",
+                          visualize.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
         scale = f"colour 0-{max_depth:.3g} m, near = {args.colormap}'s hot end"
         if K is None:
             print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale})")
             continue
-        points, used = helper.backproject(depth, K, args.ply_max_depth)
+        points, used = visualize.backproject(depth, K, args.ply_max_depth)
         point_colours = (rgb if rgb is not None else colour)[used]
-        helper.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
+        visualize.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
         print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale}), {stem}.ply "
               f"({len(points)} points)")
     return 0

@@ -36,6 +36,7 @@ from torch.utils.data import default_collate
 
 import helper
 import options
+import visualize
 from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
 from metrics import MetricAccumulator, is_better
 from model import DepthCompletionNet, count_parameters
@@ -545,20 +546,20 @@ class Trainer:
         """TensorBoard: input, prediction, GT and (photometric modes) warped nearby image + error."""
         max_depth = self.vis_max_depth or scale_max_depth(batch["gt"] if "gt" in batch else batch["d"])
         cmap, step = self.args.colormap, self.global_step
-        self.writer.image("train/rgb", helper.image_to_uint8(batch["rgb"][0]), step)
-        self.writer.image("train/sparse", helper.colorize_depth(
-            helper.dilate_sparse(helper.depth_to_numpy(batch["d"][0])), max_depth, cmap), step)
-        self.writer.image("train/pred", helper.colorize_depth(helper.depth_to_numpy(pred[0]), max_depth, cmap), step)
+        self.writer.image("train/rgb", visualize.image_to_uint8(batch["rgb"][0]), step)
+        self.writer.image("train/sparse", visualize.colorize_depth(
+            visualize.dilate_sparse(visualize.depth_to_numpy(batch["d"][0])), max_depth, cmap), step)
+        self.writer.image("train/pred", visualize.colorize_depth(visualize.depth_to_numpy(pred[0]), max_depth, cmap), step)
         if "gt" in batch:
-            self.writer.image("train/gt", helper.colorize_depth(helper.depth_to_numpy(batch["gt"][0]), max_depth, cmap), step)
+            self.writer.image("train/gt", visualize.colorize_depth(visualize.depth_to_numpy(batch["gt"][0]), max_depth, cmap), step)
         if "rgb_near" in batch:
             from inverse_warp import inverse_warp
             with torch.no_grad():
                 warped, valid = inverse_warp(batch["rgb_near"][:1].float(), pred[:1].detach().float(),
                                              batch["pose"][:1].float(), batch["K"][:1].float())
             error = ((warped - batch["rgb"][:1].float()).abs().mean(1) * valid[:, 0]).cpu().numpy()[0]
-            self.writer.image("train/warped_near", helper.image_to_uint8(warped[0] * valid[0]), step)
-            self.writer.image("train/photometric_error", helper.colorize_error(error), step)
+            self.writer.image("train/warped_near", visualize.image_to_uint8(warped[0] * valid[0]), step)
+            self.writer.image("train/photometric_error", visualize.colorize_error(error), step)
 
     def end_epoch(self, train_row: dict[str, Any]) -> None:
         """Validate (rank 0), log, save last/best, advance the epoch and the learning rate."""
@@ -629,9 +630,9 @@ class Trainer:
                  "gt": None if gt is None else gt[i]} for i in range(n_vis)]
         gt_column = ("dense GT (synthetic)" if "gt_dense" in batch else
                      self.val_gt_title() + " (scored)" if gt is not None else "no GT")
-        grid = helper.comparison_grid(rows, self.vis_max_depth, self.args.colormap,
-                                      titles=(*helper.GRID_TITLES[:3], gt_column))
-        helper.save_image(self.run_dir / "images" / f"epoch_{self.epoch:03d}.png", grid)
+        grid = visualize.comparison_grid(rows, self.vis_max_depth, self.args.colormap,
+                                      titles=(*visualize.GRID_TITLES[:3], gt_column))
+        visualize.save_image(self.run_dir / "images" / f"epoch_{self.epoch:03d}.png", grid)
         self.writer.image("val/comparison", grid, self.epoch)
 
     # ------------------------------------------------------------------ checkpoints

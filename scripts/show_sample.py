@@ -26,7 +26,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import helper
+    import visualize
     from dataloaders.kitti_loader import KittiDepth, LoaderConfig
 
     args = parse_args(argv)
@@ -35,10 +35,10 @@ def main(argv: list[str] | None = None) -> int:
     columns = [sample["rgb"].permute(1, 2, 0).numpy().astype(np.uint8)]
     for key in ("d", "gt", "gt_dense"):
         if key in sample:
-            columns.append(helper.colorize_depth(sample[key][0].numpy(), args.max_depth))
+            columns.append(visualize.colorize_depth(sample[key][0].numpy(), args.max_depth))
     gap = np.full((columns[0].shape[0], 2, 3), 255, np.uint8)
     picture = np.concatenate([part for column in columns for part in (column, gap)][:-1], axis=1)
-    helper.save_image(args.out, picture)
+    visualize.save_image(args.out, picture)
     print(f"{sample['name']}: {' | '.join(['image', 'LiDAR', 'semi-dense GT', 'dense GT'][:len(columns)])} -> {args.out}")
     return 0
 

@@ -21,6 +21,7 @@ import helper
 import main
 import options
 import predict
+import visualize
 import wiring
 from model import DepthCompletionNet
 from trainer import NonFiniteLossError, Trainer
@@ -294,7 +295,7 @@ def _check_predict(run: Path, root: Path, tmp_path: Path) -> None:
         depth = read_depth_png(out / f"{stem}_depth.png")
         assert (out / f"{stem}_depth_color.png").is_file()
         ply = out / f"{stem}.ply"
-        assert helper.read_ply_vertex_count(ply) == depth.size  # every pixel has depth >= tau
+        assert visualize.read_ply_vertex_count(ply) == depth.size  # every pixel has depth >= tau
         lines = ply.read_text().splitlines()
         assert len(lines) == lines.index("end_header") + 1 + depth.size
         x, y, z, r, g, b = lines[lines.index("end_header") + 1].split()
@@ -312,8 +313,8 @@ def _check_predict(run: Path, root: Path, tmp_path: Path) -> None:
     from dataloaders.depth_io import read_rgb
     depth = predict.predict_sample(net, read_rgb(selection / "image" / f"{stem}.png"), read_depth_png(sparse),
                                 torch.device("cpu"))
-    points, used = helper.backproject(depth, K, max_depth=20)
-    assert helper.read_ply_vertex_count(single / f"{stem}.ply") == int(((depth > 0) & (depth <= 20)).sum())
+    points, used = visualize.backproject(depth, K, max_depth=20)
+    assert visualize.read_ply_vertex_count(single / f"{stem}.ply") == int(((depth > 0) & (depth <= 20)).sum())
     assert len(points) == used.sum()
 
 
@@ -457,14 +458,14 @@ def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
 def test_comparison_grid_has_titles_and_a_colour_bar_in_metres():
     rows = [{"rgb": torch.full((3, 32, 96), 128.0), "d": torch.zeros(1, 32, 96),
              "pred": torch.full((1, 32, 96), 5.0), "gt": None}]
-    grid = helper.comparison_grid(rows, 40.0, titles=("image", "LiDAR", "prediction", "dense GT"))
-    plain = helper.colorize_depth(np.full((32, 96), 5.0, np.float32), 40.0)
+    grid = visualize.comparison_grid(rows, 40.0, titles=("image", "LiDAR", "prediction", "dense GT"))
+    plain = visualize.colorize_depth(np.full((32, 96), 5.0, np.float32), 40.0)
     assert grid.shape[1] == 4 * 96 + 3 * 2 and grid.shape[0] > 32 + 16  # a title row above, a colour bar below
     body = [y for y in range(grid.shape[0]) if np.array_equal(grid[y, 2 * 98:2 * 98 + 96], plain[0])]
     assert len(body) == 32  # the prediction tile, unchanged
-    bar = helper.color_bar(200, 40.0)
+    bar = visualize.color_bar(200, 40.0)
     row = bar[bar.shape[0] // 4 + 2]  # a row through the strip
-    near, far = helper.colorize_depth(np.array([[0.1, 39.9]], np.float32), 40.0)[0]
+    near, far = visualize.colorize_depth(np.array([[0.1, 39.9]], np.float32), 40.0)[0]
     strip = row[(row != 255).any(axis=1)]
     assert np.abs(strip[0].astype(int) - near).max() <= 20 and np.abs(strip[-1].astype(int) - far).max() <= 20
     assert (bar[-bar.shape[0] // 2:] < 128).any()  # the labels below

@@ -26,6 +26,7 @@ from torch.utils.data import default_collate
 import helper
 import main
 import options
+import visualize
 import wiring
 from dataloaders.depth_io import read_rgb, write_depth_png, write_rgb
 from dataloaders.kitti_loader import KittiDepth, LoaderConfig
@@ -258,7 +259,7 @@ def test_image_temp_files_are_unique(tmp_path):
     other = target.with_name("epoch_004.tmp.png")
     other.write_bytes(b"another process's image, half written")
     image = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3)
-    helper.save_image(target, image)
+    visualize.save_image(target, image)
     assert other.read_bytes() == b"another process's image, half written"
     assert np.array_equal(read_rgb(target), image)
     assert sorted(p.name for p in target.parent.iterdir()) == ["epoch_004.png", "epoch_004.tmp.png"]
