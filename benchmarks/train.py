@@ -68,6 +68,9 @@ def _per_step(values: list[float]) -> dict[str, float]:
     return {"median_s": statistics.median(values), "mean_s": sum(values) / len(values)}
 
 
+MIN_STEPS = 3
+
+
 def run_train_seconds(spec: dict[str, Any]) -> dict[str, Any]:
     """Training through the real loader for ``spec["seconds"]``: dense (masked MSE on ``gt``) or
     ``spec["train_mode"]`` sparse+photo (``DepthCompletionLoss`` with nearby frames and PnP poses);
@@ -114,7 +117,8 @@ def run_train_seconds(spec: dict[str, Any]) -> dict[str, Any]:
             first_step_end = fetch_start
         else:
             compute_times.append(fetch_start - step_start)
-        if fetch_start - start >= spec["seconds"]:
+        # at least MIN_STEPS steps whatever the load: the first is warm-up, per-step figures need two more
+        if fetch_start - start >= spec["seconds"] and counters["steps"] >= MIN_STEPS:
             break
     elapsed = time.perf_counter() - first_step_end
     result = dict(counters, **memory.result())
