@@ -23,8 +23,38 @@ import experiment_utils as xu  # noqa: E402
 CPU_DEFAULTS = {"train_samples": 160, "epochs": 5, "val_samples": 50}
 COLUMNS = ("input", "loss", "encoder", "skip", "width", "pairs", "max-pool", "dropout + wd", "split d/img", "image")
 DROPOUT, WEIGHT_DECAY = 0.2, 1e-4  # the paper does not state its values (not found in our sources)
-# The paper's Table 2 (KITTI val RMSE) could not be found in a reliable source: reported as "not found".
-PAPER_TABLE2 = None
+# The paper's Table 2 (KITTI val RMSE, mm; ../shared/paper/tables.md): per row, the paper's row that changes the
+# same switch. The paper's first rows differ from ours (ResNet-34; d at F1 = 32, the image rows Gray at F1 = 64),
+# so compare directions of change, not values.
+PAPER_TABLE2 = {
+    'd': {
+        'base': '1003.78 (ResNet-18)',
+        'loss_l1': '1170.58 (L1)',
+        'resnet34': '991.35 (first row)',
+        'no_skip': '1060.64 (no skips)',
+        'width_half': '991.35 (F1 = 32, first row)',
+        'width_quarter': '1015.20 (F1 = 16)',
+        'pairs4': '996.02 (4 pairs)',
+        'pairs3': '1005.94 (3 pairs)',
+        'maxpool': '1045.06 (max-pool)',
+        'dropout_wd': '1002.43 (dropout & wd)',
+    },
+    'gd': {
+        'base': '875.48 (ResNet-18)',
+        'loss_l1': '-',
+        'resnet34': '856.75 (first row, Gray)',
+        'no_skip': '1070.79 (no skips)',
+        'width_half': '887.47 (8/24, F1 = 32)',
+        'width_quarter': '-',
+        'pairs4': '857.15 (4 pairs)',
+        'pairs3': '857.45 (3 pairs)',
+        'maxpool': '859.53 (max-pool)',
+        'dropout_wd': '-',
+        'split_half': '868.97 (split 32/32)',
+        'split_narrow': '887.47 (8/24, F1 = 32)',
+        'rgb': '859.53 (RGB)',
+    },
+}
 
 
 def base_setting(modality: str, layers: int, width: int) -> dict:
@@ -140,16 +170,16 @@ def write_table(folder: Path, results: dict, baselines: dict, inputs, scale: xu.
              + ("; RMSE against the synthetic dense GT over the frame and in the top region beside" if has_dense else "")
              + ". An empty switch cell = as in the input's first row.", ""]
     for modality in inputs:
-        rows = [(setting, run) for key, (setting, run) in results.items() if key.startswith(f"{modality}-")]
+        rows = [(key, setting, run) for key, (setting, run) in results.items() if key.startswith(f"{modality}-")]
         if not rows:
             continue
         table = []
-        for setting, run in rows:
+        for key, setting, run in rows:
             regions = run["results"]
             cells = setting_cells(setting) + xu.metric_cells(regions.get("gt"))
             if has_dense:
                 cells += [xu.fmt((regions.get("dense") or {}).get("rmse")), xu.fmt((regions.get("top") or {}).get("rmse"))]
-            table.append(cells + ["not found" if PAPER_TABLE2 is None else PAPER_TABLE2])
+            table.append(cells + [PAPER_TABLE2.get(modality, {}).get(row_name(key), "-")])
         table = xu.blank_repeats(table, columns=range(1, len(COLUMNS)))
         lines += [f"## input {modality}", "",
                   xu.markdown_table([*COLUMNS, *metric_headers, *extra_headers, "paper, KITTI val RMSE"], table,
@@ -166,7 +196,8 @@ def write_table(folder: Path, results: dict, baselines: dict, inputs, scale: xu.
         rows.append(cells + [published])
     lines += [xu.markdown_table(["method", *metric_headers, *extra_headers, "published KITTI RMSE"], rows), ""]
     lines += ["## Findings", ""] + [f"- {line}" for line in findings(results)]
-    lines += ["- The paper's Table 2 numbers were not found in a reliable source, so no paper column is filled in.",
+    lines += ["- The paper column is its Table 2 row that changes the same switch (its first rows are ResNet-34, d at "
+              "F1 = 32, the image rows Gray at F1 = 64): compare the direction of each change, not the values.",
               "", "## Provenance", ""]
     compute_s = sum(run["wall_s"]["train"] + run["wall_s"]["eval"] for _, run in results.values()) + baselines["wall_s"]
     notes = [f"dropout {DROPOUT} and weight decay {WEIGHT_DECAY:g} in the regularised row (the paper's values unknown)",
@@ -181,6 +212,11 @@ def write_table(folder: Path, results: dict, baselines: dict, inputs, scale: xu.
     data = xu.write_json(folder / "ablation.json", {key: {"setting": s, "run": r} for key, (s, r) in results.items()}
                          | {"baselines": baselines})
     return [md, data]
+
+
+def row_name(key: str) -> str:
+    """Row name of a result key "<modality>-<row>" (the rgb row is filed under gd)."""
+    return key.split("-", 1)[1]
 
 
 def findings(results: dict) -> list[str]:

@@ -292,3 +292,13 @@ def test_sparsity_script_runs_end_to_end_on_the_tiny_set(tiny_root, tmp_path):
     assert "| d, supervised, scan lines |" in text and "IP-Basic, uniform" in text
     assert cv2.imread(str(tmp_path / "results" / "sparsity_loglog.png")) is not None
     assert reproduce_sparsity.main(argv) == 0  # every run is skipped the second time
+
+
+def test_every_ablation_row_has_its_paper_table2_cell():
+    """The paper column of the ablation table: a Table 2 value (or "-" where the paper has no such row)."""
+    import reproduce_ablation as ablation
+    for modality in ("d", "gd"):
+        names = [name for name, _ in ablation.grid(modality, 18, 16)]
+        assert set(names) == set(ablation.PAPER_TABLE2[modality])
+    assert ablation.PAPER_TABLE2["d"]["loss_l1"].startswith("1170.58")  # ../shared/paper/tables.md, Table 2
+    assert ablation.PAPER_TABLE2["gd"]["rgb"].startswith("859.53")
