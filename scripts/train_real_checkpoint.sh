@@ -41,15 +41,7 @@ else
     --result-dir "$WORK/runs" --run-name real_rgbd_ipbasic --no-progress --vis-samples 1
 fi
 
-"$PY" - "$WORK/runs/real_rgbd_ipbasic/val.csv" <<'EOF'
-import csv, sys
-rows = list(csv.DictReader(open(sys.argv[1])))
-rmse = [float(r["rmse"]) for r in rows]
-tail = rmse[-max(2, len(rmse) // 4):]
-spread = (max(tail) - min(tail)) / min(tail)
-print(f"val RMSE per epoch (mm): {', '.join(f'{x:.0f}' for x in rmse)}")
-print(f"last quarter ({len(tail)} epochs): spread {100 * spread:.1f} % -> {'converged' if spread < 0.03 else 'NOT converged'} (rule: < 3 %)")
-EOF
+"$PY" scripts/convergence.py "$WORK/runs/real_rgbd_ipbasic/val.csv"
 
 "$PY" scripts/export_checkpoint.py "$WORK/runs/real_rgbd_ipbasic/best.pth" "$WORK/real_kitti_rgbd_ipbasic.pth" \
   --note "trained by scripts/train_real_checkpoint.sh on the self-made targets of the real udacity_sfnd_kitti drive"

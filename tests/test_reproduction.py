@@ -302,3 +302,17 @@ def test_every_ablation_row_has_its_paper_table2_cell():
         assert set(names) == set(ablation.PAPER_TABLE2[modality])
     assert ablation.PAPER_TABLE2["d"]["loss_l1"].startswith("1170.58")  # ../shared/paper/tables.md, Table 2
     assert ablation.PAPER_TABLE2["gd"]["rgb"].startswith("859.53")
+
+
+def test_convergence_rule_on_a_val_csv(tmp_path, capsys):
+    import convergence
+    assert convergence.spread([10.0, 5.0, 4.0, 4.1])[1] == pytest.approx(0.025)
+    path = tmp_path / "val.csv"
+    path.write_text("epoch,rmse\n0,3000\n1,2500\n2,2400\n3,2300\n4,2290\n5,2280\n6,2000\n7,2010\n")
+    assert convergence.main([str(path)]) == 0
+    assert "spread 0.5 % -> converged" in capsys.readouterr().out
+    path.write_text("epoch,rmse\n0,3000\n1,2500\n2,2400\n3,2000\n")
+    convergence.main([str(path)])
+    assert "NOT converged" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        convergence.main([str(tmp_path / "missing.csv")])

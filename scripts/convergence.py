@@ -1,0 +1,43 @@
+"""The convergence rule of the recorded recipes, applied to a run's val.csv.
+
+    python scripts/convergence.py results/RUN/val.csv [--metric rmse] [--tolerance 0.03]
+
+Rule: over the last quarter of the epochs (at least 2), the validation metric stays within
+``--tolerance`` (relative) of its smallest value there. Prints the curve and the verdict; exits 0
+either way (a verdict, not a test), 2 on a missing or empty file.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+
+def spread(values: list[float]) -> tuple[list[float], float]:
+    """(the last quarter of ``values``, at least 2; its (max - min) / min)."""
+    tail = values[-max(2, len(values) // 4):]
+    return tail, (max(tail) - min(tail)) / min(tail)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("val_csv", type=Path)
+    parser.add_argument("--metric", default="rmse")
+    parser.add_argument("--tolerance", type=float, default=0.03)
+    args = parser.parse_args(argv)
+    if not args.val_csv.is_file():
+        parser.error(f"{args.val_csv}: no such file")
+    rows = list(csv.DictReader(args.val_csv.open()))
+    values = [float(r[args.metric]) for r in rows if r.get(args.metric) not in (None, "", "nan")]
+    if len(values) < 2:
+        parser.error(f"{args.val_csv}: fewer than 2 epochs with {args.metric}")
+    tail, rel = spread(values)
+    print(f"val {args.metric} per epoch: {', '.join(f'{v:.0f}' for v in values)}")
+    verdict = "converged" if rel < args.tolerance else "NOT converged"
+    print(f"last quarter ({len(tail)} epochs): spread {100 * rel:.1f} % -> {verdict} (rule: < {100 * args.tolerance:g} %)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
