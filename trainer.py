@@ -343,12 +343,14 @@ class Trainer:
     def start_description(self) -> str:
         """What the network starts from, for the summary line."""
         config = self.net.to_config()
-        start = f"weights of {self.args.init_from}" if self.init_state is not None else "initial output"
-        if config.get("scaffold", "none") != "none":
-            return f"scaffold {config['scaffold']} ({start if self.init_state is not None else 'untrained = the fill'})"
+        scaffold = config.get("scaffold", "none")
         if self.init_state is not None:
-            return start
-        return f"initial output {config['init_depth']:.2f} m"
+            start = f"weights of {self.args.init_from}"
+        elif scaffold != "none":
+            start = "untrained = the fill"
+        else:
+            return f"initial output {config['init_depth']:.2f} m"
+        return start if scaffold == "none" else f"scaffold {scaffold} ({start})"
 
     # ------------------------------------------------------------------ loop
     def train(self) -> int:

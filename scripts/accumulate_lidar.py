@@ -97,12 +97,6 @@ def consistent_with(moved: np.ndarray, scan: np.ndarray, radius: int, tolerance:
     return ok & (moved > 0)
 
 
-def grey_image(path: Path) -> np.ndarray:
-    """H x W float32 grey levels 0..255 of an RGB image file."""
-    from dataloaders.depth_io import read_rgb
-    return read_rgb(path).astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-
-
 def photo_error(depth: np.ndarray, grey_cur: np.ndarray, grey_near: np.ndarray, T_cur_to_near: np.ndarray,
                 K: np.ndarray) -> np.ndarray:
     """Mean absolute grey difference (0..255) of the 3 x 3 patch around each depth pixel and the patch
@@ -145,13 +139,15 @@ def accumulate_frame(job: dict) -> dict:
     """
     from dataloaders.depth_io import read_rgb
     from dataloaders.pose_estimator import PoseEstimator
+    from dataloaders.transforms import rgb_to_grey
     estimator = PoseEstimator(method=job["pose_method"])
     frame, depths, K = job["frame"], job["depths"], job["K"]
-    rgb = read_rgb(job["images"][frame])
-    grey = {g: grey_image(job["images"][g]) for g in [frame, *job["nears"]]}
+    rgbs = {g: read_rgb(job["images"][g]) for g in [frame, *job["nears"]]}  # each image read once
+    grey = {g: rgb_to_grey(rgb)[..., 0] for g, rgb in rgbs.items()}
+    cur = estimator.frame_features(rgbs[frame], depths[frame], K)  # detected once for all its pairs
     poses = {}
     for near in job["nears"]:
-        result = estimator.estimate(rgb, depths[frame], read_rgb(job["images"][near]), K)
+        result = estimator.estimate_from_features(cur, estimator.frame_features(rgbs[near]))
         if result.success:
             poses[near] = result.T
     votes = min(job["photo_votes"], max(1, len(poses) // 2)) if poses and job["photo_votes"] else 0
