@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scaffold import SCAFFOLDS, scaffold_fill
+from scaffold import SCAFFOLD_HEADS, SCAFFOLDS, local_candidates, n_candidates, scaffold_fill, select_depth
 
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
 BLOCKS_PER_STAGE = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -87,7 +87,8 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0,
-                 init_std: float = 1e-3, init_depth: float = 0.0, scaffold: str = "none") -> dict[str, Any]:
+                 init_std: float = 1e-3, init_depth: float = 0.0, scaffold: str = "none",
+                 scaffold_head: str = "residual") -> dict[str, Any]:
     """Validate the constructor arguments and return them as a plain JSON-able dict.
 
     ``width`` = None is resolved here (32 for modality "d", else 64), so the dict is explicit.
@@ -121,11 +122,16 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
         raise ValueError(f"scaffold must be one of {SCAFFOLDS}, got {scaffold!r}")
     if scaffold != "none" and not _uses_depth(modality):
         raise ValueError(f"scaffold {scaffold!r} fills the sparse depth: modality {modality!r} has none")
+    if scaffold_head not in SCAFFOLD_HEADS:
+        raise ValueError(f"scaffold_head must be one of {SCAFFOLD_HEADS}, got {scaffold_head!r}")
+    if scaffold_head != "residual" and scaffold == "none":
+        raise ValueError(f"scaffold_head {scaffold_head!r} refines a scaffold: scaffold 'none' has none")
     return {"modality": modality, "layers": int(layers), "width": int(width),
             "depth_fraction": float(depth_fraction), "skip": bool(skip), "pairs": int(pairs),
             "maxpool": bool(maxpool), "dropout": float(dropout), "activation": activation,
             "min_depth": float(min_depth), "output_scale": float(output_scale),
-            "init_std": float(init_std), "init_depth": float(init_depth), "scaffold": scaffold}
+            "init_std": float(init_std), "init_depth": float(init_depth), "scaffold": scaffold,
+            "scaffold_head": scaffold_head}
 
 
 def _split_channels(width: int, depth_fraction: float) -> tuple[int, int]:
@@ -226,19 +232,23 @@ class DepthCompletionNet(nn.Module):
             the output is ``fill x exp(r)`` with the final conv ``r`` initialised to zero, so the
             untrained network outputs the fill exactly; ``output_scale`` and ``init_depth`` are then
             unused. Where the fill is empty (no LiDAR at all) the base is ``max(init_depth, min_depth)``.
+        scaffold_head: with a scaffold, "residual" (fill x exp(r)) or "select" (``scaffold.py``: the
+            network also blends the farthest / nearest LiDAR depths of 5, 9 and 15 px windows, which
+            are extra depth inputs, through a softmax and a gate; the untrained network still
+            outputs the fill exactly).
     """
 
     def __init__(self, modality: str = "rgbd", layers: int = 34, width: int | None = None,
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0, init_std: float = 1e-3,
-                 init_depth: float = 0.0, scaffold: str = "none"):
+                 init_depth: float = 0.0, scaffold: str = "none", scaffold_head: str = "residual"):
         super().__init__()
         cfg = model_config(modality=modality, layers=layers, width=width,
                            depth_fraction=depth_fraction, skip=skip, pairs=pairs, maxpool=maxpool,
                            dropout=dropout, activation=activation, min_depth=min_depth,
                            output_scale=output_scale, init_std=init_std, init_depth=init_depth,
-                           scaffold=scaffold)
+                           scaffold=scaffold, scaffold_head=scaffold_head)
         self._config = cfg
         self.modality = modality
         self.image_key = _image_key(modality)
@@ -248,6 +258,7 @@ class DepthCompletionNet(nn.Module):
         self.min_depth = cfg["min_depth"]
         self.output_scale = cfg["output_scale"]
         self.scaffold = cfg["scaffold"]
+        self.select = cfg["scaffold_head"] == "select"
         self.scaffold_floor = max(cfg["init_depth"], cfg["min_depth"], 1e-3)  # metres, where the fill is empty
         w, act = cfg["width"], activation
         # Total downsampling factor: conv3..conv(P+1) halve each (P - 1 of them), max-pool once more.
@@ -259,7 +270,8 @@ class DepthCompletionNet(nn.Module):
         dec_out = self._build_decoder(w, enc_channels, act, convt1_stride=2 if cfg["maxpool"] else 1)
         self.dropout = nn.Dropout2d(cfg["dropout"]) if cfg["dropout"] > 0 else None
         n_final = dec_out[1] + (enc_channels[1] if self.skip else 0)
-        self.convtf = nn.Sequential(nn.Conv2d(n_final, 1, 1, bias=True))
+        n_out = n_candidates() + 2 if self.select else 1  # select: r, gate, K logits
+        self.convtf = nn.Sequential(nn.Conv2d(n_final, n_out, 1, bias=True))
         self.reset_parameters(cfg["init_std"], cfg["init_depth"])
 
     # ----------------------------------------------------------------------------- building
@@ -270,7 +282,8 @@ class DepthCompletionNet(nn.Module):
         else:
             n_depth = n_image = width
         if self.use_depth:
-            n_channels = KEY_CHANNELS["d"] + (self.scaffold != "none")  # sparse depth (+ its fill)
+            # sparse depth (+ its fill (+ the select head's other candidates))
+            n_channels = KEY_CHANNELS["d"] + (self.scaffold != "none") + (n_candidates() - 1) * self.select
             self.conv1_d = conv_bn_act(n_channels, n_depth, 3, 1, activation)
         if self.image_key is not None:
             self.conv1_img = conv_bn_act(KEY_CHANNELS[self.image_key], n_image, 3, 1, activation)
@@ -387,13 +400,30 @@ class DepthCompletionNet(nn.Module):
             return None
         return scaffold_fill(batch["d"], self.scaffold)
 
-    def raw_output(self, batch: Mapping[str, torch.Tensor], scaffold: torch.Tensor | None = None) -> torch.Tensor:
-        """Network output before scaling and clipping: N x 1 x H x W float32, metres / output_scale
-        (with a scaffold: the log-depth correction r). ``scaffold``: ``fill(batch)``, computed if None."""
+    def base(self, scaffold: torch.Tensor) -> torch.Tensor:
+        """The scaffold (N x 1 x H x W metres) with its empty pixels at ``scaffold_floor``."""
+        return torch.where(scaffold > 0, scaffold, torch.full_like(scaffold, self.scaffold_floor))
+
+    def candidates(self, batch: Mapping[str, torch.Tensor], scaffold: torch.Tensor | None) -> torch.Tensor | None:
+        """The select head's N x K x H x W candidate depths (metres), or None without that head."""
+        if not self.select:
+            return None
+        return local_candidates(batch["d"], self.base(scaffold))
+
+    def raw_output(self, batch: Mapping[str, torch.Tensor], scaffold: torch.Tensor | None = None,
+                   candidates: torch.Tensor | None = None) -> torch.Tensor:
+        """Network output before scaling and clipping: N x C x H x W float32, metres / output_scale
+        (with a scaffold: the log-depth correction r; with the select head C = K + 2: r, the gate and
+        K logits). ``scaffold``: ``fill(batch)``, ``candidates``: ``candidates(batch, scaffold)``,
+        computed if None."""
         inputs = self._inputs(batch)
         if self.scaffold != "none":
             scaffold = self.fill(inputs) if scaffold is None else scaffold
-            inputs["d"] = torch.cat((inputs["d"].to(scaffold.dtype), scaffold), dim=1)
+            channels = [inputs["d"].to(scaffold.dtype), scaffold]
+            if self.select:
+                candidates = self.candidates(inputs, scaffold) if candidates is None else candidates
+                channels.append(candidates[:, 1:])
+            inputs["d"] = torch.cat(channels, dim=1)
         height, width = next(iter(inputs.values())).shape[-2:]
         skips = {1: self._conv1(inputs)}
         x = skips[1] if self.maxpool is None else self.maxpool(skips[1])
@@ -407,14 +437,19 @@ class DepthCompletionNet(nn.Module):
         y = self.convtf(x)
         return y[:, :, :height, :width].float()
 
-    def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None) -> torch.Tensor:
-        """raw (N x 1 x H x W) -> metres: scale x raw in train mode, relu(scale x raw - tau) + tau in eval.
-        With a scaffold (N x 1 x H x W metres): scaffold x exp(raw), the same clip in eval."""
+    def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None,
+                     candidates: torch.Tensor | None = None) -> torch.Tensor:
+        """raw (N x C x H x W) -> N x 1 x H x W metres: scale x raw in train mode, relu(scale x raw - tau)
+        + tau in eval. With a scaffold (N x 1 x H x W metres): scaffold x exp(raw), or with the select
+        head ``scaffold.select_depth`` of the ``candidates``; the same clip in eval."""
         if scaffold is None:
             depth = self.output_scale * raw.float()
         else:
-            base = torch.where(scaffold > 0, scaffold, torch.full_like(scaffold, self.scaffold_floor))
-            depth = base * torch.exp(raw.float().clamp(-5.0, 5.0))
+            base = self.base(scaffold)
+            if self.select:
+                depth = select_depth(base, candidates, raw.float())
+            else:
+                depth = base * torch.exp(raw.float().clamp(-5.0, 5.0))
             return depth if self.training else depth.clamp(min=self.min_depth)  # exact: the fill itself
         if self.training:
             return depth
@@ -424,4 +459,5 @@ class DepthCompletionNet(nn.Module):
         """batch: "d" N x 1 x H x W metres (0 = none) and/or "rgb" N x 3 x H x W / "g" N x 1 x H x W
         (0..255), as the modality needs. Returns N x 1 x H x W float32 depth in metres."""
         scaffold = self.fill(batch)
-        return self.scale_output(self.raw_output(batch, scaffold), scaffold)
+        candidates = self.candidates(batch, scaffold)
+        return self.scale_output(self.raw_output(batch, scaffold, candidates), scaffold, candidates)

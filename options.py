@@ -13,7 +13,7 @@ import re
 import warnings
 from pathlib import Path
 
-from scaffold import SCAFFOLDS
+from scaffold import SCAFFOLD_HEADS, SCAFFOLDS
 
 TRAIN_MODES = ("dense", "sparse", "photo", "sparse+photo", "dense+photo")
 INPUTS = ("d", "rgb", "rgbd", "g", "gd")
@@ -197,6 +197,11 @@ def _add_model_options(group) -> None:
                        help="beyond the paper: refine a classical fill of the input LiDAR (nearest or "
                             "ipbasic): the fill is a second depth input and the output is fill x exp(r), "
                             "r initialised to 0 (the untrained network outputs the fill); none = the paper")
+    group.add_argument("--scaffold-head", default="residual", choices=SCAFFOLD_HEADS,
+                       help="with --scaffold: residual = fill x exp(r); select = the network also blends the "
+                            "farthest / nearest LiDAR depths of 5, 9, 15 px windows around each pixel (a "
+                            "softmax and a gate, zero-initialised: the untrained network still outputs the "
+                            "fill), which lets it move object boundaries the fill smears")
 
 
 def _init_depth(text: str) -> float | str:
@@ -396,6 +401,8 @@ def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     if args.scaffold != "none" and "d" not in args.input:
         raise ValueError(f"--scaffold {args.scaffold} fills the sparse depth: needs --input d, rgbd or gd, "
                          f"not --input {args.input}")
+    if args.scaffold_head != "residual" and args.scaffold == "none":
+        raise ValueError(f"--scaffold-head {args.scaffold_head} refines a scaffold: give --scaffold nearest or ipbasic")
     if args.batch_size is None:
         args.batch_size = 16 if args.input == "d" else 8
     step, gamma = LR_DECAYS[args.lr_decay]

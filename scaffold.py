@@ -49,3 +49,68 @@ def scaffold_fill(sparse, kind: str):
     filled = np.stack([fill_numpy(np.nan_to_num(image[0], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0), kind)[None]
                        for image in depth])
     return torch.from_numpy(filled).to(sparse.device)
+
+
+# ------------------------------------------------------------------------------------------------
+# The select head (--scaffold-head select): the network also chooses among the LiDAR depths near
+# each pixel. On real KITTI frames ~90 % of IP-Basic's squared error sits in the 1 % of pixels at
+# object boundaries, where its dilation spreads the near object over the background; an oracle that
+# picks the best LiDAR depth of a 9 x 9 window halves the RMSE there. A multiplicative residual has
+# to move such a pixel by a factor 2-5, which an L1-trained network does not do; choosing the far
+# (or near) depth of its window is one softmax away.
+#
+#   m     = sum_k w_k c_k,            w = softmax(z) over K candidates, c_0 = the scaffold
+#   depth = (s + g (m - s)) x exp(r), g = clamp(g_raw, 0, 1) with a straight-through gradient
+#
+# With the last conv zero-initialised, g = r = 0 and the untrained network outputs the scaffold
+# exactly; the straight-through clamp keeps every pixel's gate trainable (a plain clamp would
+# freeze those that step below 0 on the first update).
+
+SCAFFOLD_HEADS = ("residual", "select")
+SELECT_WINDOWS = (5, 9, 15)  # pixels: the windows whose farthest and nearest LiDAR depths are candidates
+
+
+def n_candidates(windows: tuple[int, ...] = SELECT_WINDOWS) -> int:
+    """K: the scaffold plus a far and a near depth per window."""
+    return 1 + 2 * len(windows)
+
+
+def local_candidates(sparse, scaffold, windows: tuple[int, ...] = SELECT_WINDOWS):
+    """Candidate depths of every pixel.
+
+    Args:
+        sparse: N x 1 x H x W sparse depth, metres (0 = no point).
+        scaffold: N x 1 x H x W metres, the fill (its base where a window holds no point).
+        windows: odd window sizes in pixels.
+    Returns:
+        N x K x H x W metres, K = ``n_candidates(windows)``: the scaffold, then for each window the
+        farthest and the nearest LiDAR depth within it (the scaffold where it holds none).
+    """
+    import torch
+    import torch.nn.functional as F
+    sparse = torch.nan_to_num(sparse.to(scaffold.dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0)
+    inverse = torch.where(sparse > 0, 1.0 / sparse.clamp(min=1e-3), torch.zeros_like(sparse))
+    out = [scaffold]
+    for size in windows:
+        far = F.max_pool2d(sparse, size, stride=1, padding=size // 2)
+        near_inverse = F.max_pool2d(inverse, size, stride=1, padding=size // 2)
+        near = torch.where(near_inverse > 0, 1.0 / near_inverse.clamp(min=1e-6), scaffold)
+        out += [torch.where(far > 0, far, scaffold), near]
+    return torch.cat(out, dim=1)
+
+
+def select_depth(scaffold, candidates, raw):
+    """The select head's depth.
+
+    Args:
+        scaffold: N x 1 x H x W metres (> 0).
+        candidates: N x K x H x W metres (``local_candidates``).
+        raw: N x (K + 2) x H x W network output: r (log-depth residual), g_raw (gate), z (K logits).
+    Returns:
+        N x 1 x H x W metres.
+    """
+    import torch
+    residual, gate_raw, logits = raw[:, :1], raw[:, 1:2], raw[:, 2:]
+    gate = gate_raw + (gate_raw.clamp(0.0, 1.0) - gate_raw).detach()
+    mixed = (torch.softmax(logits, dim=1) * candidates).sum(dim=1, keepdim=True)
+    return (scaffold + gate * (mixed - scaffold)) * torch.exp(residual.clamp(-5.0, 5.0))

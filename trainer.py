@@ -350,7 +350,8 @@ class Trainer:
             start = "untrained = the fill"
         else:
             return f"initial output {config['init_depth']:.2f} m"
-        return start if scaffold == "none" else f"scaffold {scaffold} ({start})"
+        head = "" if config.get("scaffold_head", "residual") == "residual" else f", {config['scaffold_head']} head"
+        return f"scaffold {scaffold}{head} ({start})"
 
     # ------------------------------------------------------------------ loop
     def train(self) -> int:
@@ -678,7 +679,8 @@ class Trainer:
         return 130
 
 
-NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold"}
+NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold",
+                   "scaffold_head": "scaffold_head"}
 
 
 def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
@@ -696,8 +698,9 @@ def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
     config = DepthCompletionNet.from_config(state["model_config"]).to_config()
     for option, key in NETWORK_OPTIONS.items():
         if option in explicit and getattr(args, option) != config[key]:
-            raise InputError(f"--{option} {getattr(args, option)} disagrees with --init-from {args.init_from}, "
-                             f"whose network has {key} {config[key]!r}: omit --{option}")
+            flag = "--" + option.replace("_", "-")
+            raise InputError(f"{flag} {getattr(args, option)} disagrees with --init-from {args.init_from}, "
+                             f"whose network has {key} {config[key]!r}: omit {flag}")
         setattr(args, option, config[key])
     if args.train_mode.endswith("photo") and "d" not in args.input:
         raise InputError(f"--train-mode {args.train_mode} needs sparse depth in the input, but the --init-from "

@@ -182,7 +182,7 @@ def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:
     return dict(modality=args.input, layers=args.layers, width=width, depth_fraction=depth_fraction,
                 skip=not args.no_skip, pairs=args.pairs, maxpool=args.maxpool, dropout=args.dropout,
                 activation=args.activation, min_depth=args.min_depth, init_depth=float(init_depth),
-                scaffold=getattr(args, "scaffold", "none"))
+                scaffold=getattr(args, "scaffold", "none"), scaffold_head=getattr(args, "scaffold_head", "residual"))
 
 
 def auto_init_depth(dataset, n_samples: int = 16) -> float:

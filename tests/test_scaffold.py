@@ -14,7 +14,7 @@ import options
 from baselines import ip_basic_fill, nearest_fill
 from dataloaders.depth_io import read_depth_png, write_depth_png
 from model import DepthCompletionNet, count_parameters
-from scaffold import scaffold_fill
+from scaffold import n_candidates, scaffold_fill
 from tests.test_main import CPU, tiny_args, tiny_dataset_root
 from trainer import Trainer
 
@@ -78,6 +78,41 @@ def test_the_correction_is_learned_and_stays_finite_on_empty_lidar():
     with torch.no_grad():
         empty = net.eval()({"d": torch.zeros(1, 1, 40, 64)})
     assert torch.isfinite(empty).all() and (empty >= net.min_depth).all()
+
+
+def test_select_head_starts_at_the_fill_and_learns_to_pick_the_far_side_of_an_edge():
+    # A near object (10 m) left of column 30 in front of a far wall (40 m); IP-Basic's dilation spreads
+    # the near depth over the wall's first pixels, the select head's far candidate holds the wall.
+    height, width = 32, 64
+    target = torch.full((1, 1, height, width), 40.0)
+    target[..., :30] = 10.0
+    sparse = torch.zeros_like(target)
+    sparse[..., ::4, ::3] = target[..., ::4, ::3]
+    batch = {"d": sparse}
+    net = DepthCompletionNet("d", 18, width=8, scaffold="ipbasic", scaffold_head="select").train()
+    fill = scaffold_fill(sparse, "ipbasic")
+    with torch.no_grad():
+        assert torch.equal(net(batch), fill)  # untrained: exactly the fill
+    candidates = net.candidates(batch, fill)
+    assert candidates.shape == (1, n_candidates(), height, width) and torch.equal(candidates[:, :1], fill)
+    assert (candidates[:, 1::2] >= candidates[:, 2::2]).all()  # far >= near in every window
+    edge = (slice(None), slice(None), slice(None), slice(30, 32))
+    assert (fill[edge] - target[edge]).abs().mean() > 3.0  # the fill's smeared boundary
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(60):
+        loss = (net(batch) - target).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        pred = net(batch)
+    assert (pred[edge] - target[edge]).abs().mean() < 0.5 * (fill[edge] - target[edge]).abs().mean()
+    assert torch.isfinite(pred).all() and (pred > 0).all()
+    assert count_parameters(net) > count_parameters(DepthCompletionNet("d", 18, width=8, scaffold="ipbasic"))
+    config = net.to_config()
+    assert config["scaffold_head"] == "select" and DepthCompletionNet.from_config(config).to_config() == config
+    with pytest.raises(ValueError, match="scaffold_head"):
+        DepthCompletionNet("d", 18, width=8, scaffold_head="select")  # no scaffold to refine
 
 
 def test_scaffold_is_built_from_the_points_kept_and_drop_loss_scores_the_hidden_ones(tiny_root, tmp_path):

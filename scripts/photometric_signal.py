@@ -1,0 +1,145 @@
+"""Does the photometric loss know the right depth on this data? A diagnostic for self-supervision.
+
+    python scripts/photometric_signal.py [--samples 20] [main.py data options ...]
+    python scripts/photometric_signal.py --data-folder RAW --data-layout kitti_raw --samples 20
+
+For evenly spaced training samples of the data that ``main.py`` would train on (the same data
+options: ``--data-folder``, ``--data-layout``, ``--drives``, ``--crop``, ``--near-window``, ...;
+nearby frames and poses as in ``-m sparse+photo``), the nearby image is warped into the current
+frame with the IP-Basic fill of the LiDAR multiplied by a scale (0.5 .. 4), with the dense GT where
+the data has one (the synthetic world), and not at all. Printed per region (``lidar``: rows from
+the top LiDAR row down; ``above``: the rows above it, where only the photometric term teaches a
+network): the mean L1 photometric error (0..255) of each, on the pixels where the warp of every
+depth is valid; how often each scale is the best; and the parallax (pixels the translation moves a
+pixel at its fill depth beyond where it would be at infinity: only that part of the motion carries
+depth).
+
+Reading it: if the error's minimum sits at scale 1, the photometric term agrees with the fill and has
+nothing to add; a flat curve (parallax ~1 px) means it cannot tell depths apart; a minimum at
+another scale says which way it pulls the network; a GT error well below the fill's says how much a
+perfect depth would gain. Only static pairs and failed poses are skipped, as the loader marks them.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SCALES = (0.5, 0.8, 1.0, 1.25, 2.0, 4.0)
+REGIONS = ("lidar", "above")
+
+
+def region_rows(sparse: np.ndarray) -> dict[str, slice]:
+    """Row ranges of the regions of an H x W sparse depth map (metres): lidar = from its top point down."""
+    rows = np.nonzero((sparse > 0).any(axis=1))[0]
+    top = int(rows.min()) if rows.size else sparse.shape[0]
+    return {"lidar": slice(top, None), "above": slice(0, top)}
+
+
+def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES) -> dict[str, dict[str, float]]:
+    """Photometric errors of one sample.
+
+    Args:
+        sample: a training sample of a photometric mode: "rgb", "rgb_near" 3 x H x W (0..255),
+            "d" 1 x H x W metres, "pose" 4 x 4 T_{cur->near}, "K" 3 x 3, optionally "gt_dense".
+        scales: factors applied to the fill.
+    Returns:
+        {region: {"x<scale>": error, "gt": error (if dense GT), "nowarp": error, "parallax": px,
+        "n_pixels": count}}; regions with no pixel valid for every warp are left out.
+    """
+    import torch
+
+    from baselines import ip_basic_fill
+    from inverse_warp import backproject, inverse_warp, project, transform_points
+    sparse = sample["d"][0].numpy()
+    fill = torch.from_numpy(ip_basic_fill(sparse))[None, None]
+    rgb, near = sample["rgb"][None].float(), sample["rgb_near"][None].float()
+    pose, K = sample["pose"][None].float(), sample["K"][None].float()
+    depths = {f"x{s:g}": fill * s for s in scales}
+    if "gt_dense" in sample:
+        gt = sample["gt_dense"][None].float()
+        depths = {name: torch.where(gt > 0, d, torch.zeros_like(d)) for name, d in depths.items()}
+        depths["gt"] = gt
+    errors, valid = {}, torch.ones_like(fill, dtype=torch.bool)
+    for name, depth in depths.items():
+        warped, ok = inverse_warp(near, depth, pose, K)
+        errors[name] = (warped - rgb).abs().mean(dim=1, keepdim=True)
+        valid &= ok
+    errors["nowarp"] = (near - rgb).abs().mean(dim=1, keepdim=True)
+    at_fill, _ = project(transform_points(backproject(fill, K), pose), K)
+    at_infinity, _ = project(transform_points(backproject(fill * 1e4, K), pose), K)
+    parallax = (at_fill - at_infinity).norm(dim=1, keepdim=True)
+    out = {}
+    for region, rows in region_rows(sparse).items():
+        mask = valid[..., rows, :]
+        if not bool(mask.any()):
+            continue
+        stats = {name: float(e[..., rows, :][mask].mean()) for name, e in errors.items()}
+        stats["parallax"] = float(parallax[..., rows, :][mask].median())
+        stats["n_pixels"] = int(mask.sum())
+        out[region] = stats
+    return out
+
+
+def summarise(per_sample: list[dict], scales: tuple[float, ...] = SCALES) -> str:
+    """The printed table: mean errors per region, how often each scale wins, median parallax."""
+    names = [f"x{s:g}" for s in scales]
+    has_gt = any("gt" in r for s in per_sample for r in s.values())
+    header = ["region", "pairs"] + [f"fill {n}" for n in names] + (["GT"] if has_gt else []) + \
+        ["no warp", "best scale (pairs)", "parallax px (median)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for region in REGIONS:
+        rows = [s[region] for s in per_sample if region in s]
+        if not rows:
+            continue
+        means = [np.mean([r[n] for r in rows]) for n in names]
+        best = [scales[int(np.argmin([r[n] for n in names]))] for r in rows]
+        wins = ", ".join(f"x{s:g}: {best.count(s)}" for s in scales if best.count(s))
+        cells = [region, str(len(rows))] + [f"{m:.2f}" for m in means]
+        if has_gt:
+            cells.append(f"{np.mean([r['gt'] for r in rows if 'gt' in r]):.2f}")
+        cells += [f"{np.mean([r['nowarp'] for r in rows]):.2f}", wins, f"{np.median([r['parallax'] for r in rows]):.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     epilog="Other options are main.py's data options.")
+    parser.add_argument("--samples", type=int, default=20, help="training samples to measure (evenly spaced)")
+    args, data_argv = parser.parse_known_args(argv)
+    if args.samples < 1:
+        parser.error(f"--samples {args.samples}: must be >= 1")
+    import torch
+
+    import options
+    from wiring import InputError, build_dataset, resolve_data_folder
+    torch.set_num_threads(1)
+    try:
+        run_args = options.parse_args(["-m", "sparse+photo", "--no-hflip", "--jitter", "0", "-w", "0", *data_argv])
+        dataset = build_dataset(run_args, "train", "rgbd", resolve_data_folder(run_args))
+    except (ValueError, InputError) as exc:
+        print(f"photometric_signal.py: error: {exc}", file=sys.stderr)
+        return 2
+    indices = np.unique(np.linspace(0, len(dataset) - 1, min(args.samples, len(dataset))).round().astype(int))
+    per_sample, skipped = [], 0
+    for index in indices:
+        sample = dataset[int(index)]
+        if not bool(sample["pose_valid"]) or bool(sample.get("pose_static", False)):
+            skipped += 1
+            continue
+        per_sample.append(sample_errors(sample))
+    print(f"{len(per_sample)} pairs measured, {skipped} static or failed poses skipped "
+          f"({len(dataset)} training samples); photometric L1 error, 0..255, lower = better")
+    if per_sample:
+        print(summarise(per_sample))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
