@@ -5,8 +5,11 @@
 
 Trains the rgbd network three ways -- photometric loss only (``-m photo``), self-supervised
 (``-m sparse+photo``: sparse LiDAR + photometric + smoothness) and supervised (``-m dense``: semi-dense
-GT) -- plus a fourth row beyond the paper (self-supervised with ``--drop-input-points 0.5 --w-smooth 0.5``,
-the quick start's training aids), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
+GT) -- plus rows beyond the paper: self-supervised with ``--drop-input-points 0.5 --w-smooth 0.5``
+(the quick start's training aids), and the four modes again refining the IP-Basic fill (``--scaffold
+ipbasic``; the self-supervised ones at lr 2e-4, a tenth of the others: they start from a good depth
+map and larger steps leave it; ``-m sparse`` with the scaffold is the control that says whether the
+photometric term earns its place), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
 and IP-Basic on the same frames. On the synthetic set three regions are scored: (a) the semi-dense GT
 (the paper's protocol), (b) the dense GT over the whole frame, (c) the dense GT above the topmost
 semi-dense GT row, where the paper argues (a) underrates self-supervision. Writes
@@ -23,12 +26,17 @@ import experiment_utils as xu  # noqa: E402
 CPU_DEFAULTS = {"train_samples": 200, "epochs": 6, "val_samples": 50}
 # Beyond the paper: the training aids of the README's quick start (main.py --help, "loss").
 AIDS = ("--drop-input-points", "0.5", "--w-smooth", "0.5")
+SCAFFOLD_SELF = ("--scaffold", "ipbasic", "--lr", "2e-4")  # the last --lr wins over the scale's
 # (run key, train mode, title, paper KITTI val RMSE in mm (Table 3) or None, extra main.py options)
 METHODS = (("photo", "photo", "photometric only", 1901, ()),
            ("sparse+photo", "sparse+photo", "self-supervised (sparse + photo)", 1385, ()),
            ("sparse+photo+aids", "sparse+photo", "self-supervised + input-point dropout 0.5, w_smooth 0.5 (ours)",
             None, AIDS),
-           ("dense", "dense", "supervised (semi-dense GT)", 879, ()))
+           ("dense", "dense", "supervised (semi-dense GT)", 879, ()),
+           ("photo+scaffold", "photo", "photometric only + scaffold (ours)", None, SCAFFOLD_SELF),
+           ("sparse+scaffold", "sparse", "sparse LiDAR only + scaffold (ours, control)", None, SCAFFOLD_SELF),
+           ("sparse+photo+scaffold", "sparse+photo", "self-supervised + scaffold (ours)", None, SCAFFOLD_SELF),
+           ("dense+scaffold", "dense", "supervised + scaffold, L1 (ours)", None, ("--scaffold", "ipbasic", "-c", "l1")))
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae")
 
 
@@ -77,13 +85,18 @@ def findings(runs: dict, baselines: dict) -> list[str]:
         text = " < ".join(f"{titles[m].split(' (')[0]} {rmse[m]:.0f}" for m in order)
         line = f"({label}) {xu.REGION_TITLES[region]}: RMSE {text} mm"
         if region == "gt":
-            holds = rmse["photo"] > rmse["sparse+photo"] > rmse["dense"]
-            line += f"; the paper's ordering (photo worst, supervised best) {'holds' if holds else 'does NOT hold'}"
+            for suffix, what in (("", "the paper's networks"), ("+scaffold", "with the scaffold")):
+                holds = rmse[f"photo{suffix}"] > rmse[f"sparse+photo{suffix}"] > rmse[f"dense{suffix}"]
+                line += (f"; {what}: the paper's ordering (photo worst, supervised best) "
+                         f"{'holds' if holds else 'does NOT hold'}")
         else:
             ratio_a = runs["sparse+photo"]["results"]["gt"]["rmse"] / runs["dense"]["results"]["gt"]["rmse"]
             ratio = rmse["sparse+photo"] / rmse["dense"]
             line += (f"; self-supervised / supervised = {ratio:.2f} (on (a) {ratio_a:.2f}): "
                      f"the gap {'shrinks' if ratio < ratio_a else 'does not shrink'} away from the semi-dense GT")
+        gain = rmse["sparse+photo+scaffold"] / rmse["sparse+scaffold"] - 1
+        line += (f"; the photometric term with the scaffold: sparse+photo vs sparse {100 * gain:+.1f} % RMSE "
+                 f"({'earns its place' if gain < 0 else 'does not help'})")
         for key in ("ip_basic", "nearest"):
             baseline = (baselines["results"][key].get(region) or {}).get("rmse")
             if baseline is not None:
