@@ -104,13 +104,14 @@ def _writable_cache_dir(data_folder: Path, name: str, result_dir: Path) -> Path:
     return result_dir / name / tag
 
 
-def loader_config(args: Namespace, split: str, modality: str, data_folder: Path):
+def loader_config(args: Namespace, split: str, modality: str, data_folder: Path, with_near: bool | None = None):
     """Loader options of ``split`` from the command line: a LoaderConfig (--data-layout kitti; splits
     'train', 'val', 'select', 'test_completion') or a SequenceConfig (kitti_raw / folder; 'train', 'val',
-    whose ``gt`` is the held-out LiDAR points)."""
+    whose ``gt`` is the held-out LiDAR points). ``with_near``: load nearby frames and poses (None: in the
+    training split of the photometric modes, as training does)."""
     from dataloaders.kitti_loader import LoaderConfig
     train = split == "train"
-    photo = train and args.train_mode.endswith("photo")
+    photo = (train and args.train_mode.endswith("photo")) if with_near is None else with_near
     values = dict(modality=modality, raw_root=None if args.raw_folder is None else str(args.raw_folder),
                   hflip=not args.no_hflip, jitter=args.jitter, with_near=photo, near_window=args.near_window,
                   n_near=2 if args.photo_min_reproj else 1, static_translation_m=args.static_translation,
@@ -135,13 +136,14 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path)
                           projection_cache_dir=None if proj_dir is None else str(proj_dir))
 
 
-def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path):
-    """The dataset of ``split`` in --data-layout under ``data_folder`` (dataloaders.factory)."""
+def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path, with_near: bool | None = None):
+    """The dataset of ``split`` in --data-layout under ``data_folder`` (dataloaders.factory);
+    ``with_near`` as in ``loader_config``."""
     from dataloaders.factory import LAYOUT_SPLITS, build_dataset as build_layout_dataset
     if split not in LAYOUT_SPLITS[args.data_layout]:
         raise InputError(f"split {split!r} exists only in --data-layout kitti; --data-layout {args.data_layout} "
                          f"has {', '.join(LAYOUT_SPLITS[args.data_layout])}")
-    config = loader_config(args, split, modality, data_folder)
+    config = loader_config(args, split, modality, data_folder, with_near)
     try:
         return build_layout_dataset(args.data_layout, data_folder, split, config)
     except (FileNotFoundError, PermissionError) as exc:

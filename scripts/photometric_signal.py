@@ -2,6 +2,7 @@
 
     python scripts/photometric_signal.py [--samples 20] [main.py data options ...]
     python scripts/photometric_signal.py --data-folder RAW --data-layout kitti_raw --samples 20
+    python scripts/photometric_signal.py --checkpoint A.pth --checkpoint B.pth --split val [data options ...]
 
 For evenly spaced training samples of the data that ``main.py`` would train on (the same data
 options: ``--data-folder``, ``--data-layout``, ``--drives``, ``--crop``, ``--near-window``, ...;
@@ -12,7 +13,9 @@ the top LiDAR row down; ``above``: the rows above it, where only the photometric
 network): the mean L1 photometric error (0..255) of each, on the pixels where the warp of every
 depth is valid; how often each scale is the best; and the parallax (pixels the translation moves a
 pixel at its fill depth beyond where it would be at infinity: only that part of the motion carries
-depth).
+depth). ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
+prediction, which scores a model where no GT exists (above the LiDAR of a real drive); use
+``--split val`` (frames it did not train on).
 
 Reading it: if the error's minimum sits at scale 1, the photometric term agrees with the fill and has
 nothing to add; a flat curve (parallax ~1 px) means it cannot tell depths apart; a minimum at
@@ -41,15 +44,18 @@ def region_rows(sparse: np.ndarray) -> dict[str, slice]:
     return {"lidar": slice(top, None), "above": slice(0, top)}
 
 
-def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES) -> dict[str, dict[str, float]]:
+def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES,
+                  predictions: dict | None = None) -> dict[str, dict[str, float]]:
     """Photometric errors of one sample.
 
     Args:
         sample: a training sample of a photometric mode: "rgb", "rgb_near" 3 x H x W (0..255),
             "d" 1 x H x W metres, "pose" 4 x 4 T_{cur->near}, "K" 3 x 3, optionally "gt_dense".
         scales: factors applied to the fill.
+        predictions: {name: 1 x 1 x H x W metres} networks' depths of this sample, scored as well.
     Returns:
-        {region: {"x<scale>": error, "gt": error (if dense GT), "nowarp": error, "parallax": px,
+        {region: {"x<scale>": error, "gt": error (if dense GT), name: error (each prediction),
+        "nowarp": error, "parallax": px,
         "n_pixels": count}}; regions with no pixel valid for every warp are left out.
     """
     import torch
@@ -65,6 +71,8 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES) -> dict[str,
         gt = sample["gt_dense"][None].float()
         depths = {name: torch.where(gt > 0, d, torch.zeros_like(d)) for name, d in depths.items()}
         depths["gt"] = gt
+    for name, depth in (predictions or {}).items():
+        depths[name] = torch.where(gt > 0, depth, torch.zeros_like(depth)) if "gt_dense" in sample else depth
     errors, valid = {}, torch.ones_like(fill, dtype=torch.bool)
     for name, depth in depths.items():
         warped, ok = inverse_warp(near, depth, pose, K)
@@ -86,11 +94,11 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES) -> dict[str,
     return out
 
 
-def summarise(per_sample: list[dict], scales: tuple[float, ...] = SCALES) -> str:
+def summarise(per_sample: list[dict], scales: tuple[float, ...] = SCALES, models: tuple[str, ...] = ()) -> str:
     """The printed table: mean errors per region, how often each scale wins, median parallax."""
     names = [f"x{s:g}" for s in scales]
     has_gt = any("gt" in r for s in per_sample for r in s.values())
-    header = ["region", "pairs"] + [f"fill {n}" for n in names] + (["GT"] if has_gt else []) + \
+    header = ["region", "pairs"] + [f"fill {n}" for n in names] + (["GT"] if has_gt else []) + list(models) + \
         ["no warp", "best scale (pairs)", "parallax px (median)"]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for region in REGIONS:
@@ -103,26 +111,46 @@ def summarise(per_sample: list[dict], scales: tuple[float, ...] = SCALES) -> str
         cells = [region, str(len(rows))] + [f"{m:.2f}" for m in means]
         if has_gt:
             cells.append(f"{np.mean([r['gt'] for r in rows if 'gt' in r]):.2f}")
+        cells += [f"{np.mean([r[m] for r in rows]):.2f}" for m in models]
         cells += [f"{np.mean([r['nowarp'] for r in rows]):.2f}", wins, f"{np.median([r['parallax'] for r in rows]):.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def model_names(paths: list[Path]) -> dict[str, Path]:
+    """Column names of the checkpoints: the file stem, or folder/stem where stems repeat (runs' best.pth)."""
+    stems = [path.stem for path in paths]
+    names = {(path.stem if stems.count(path.stem) == 1 else f"{path.parent.name}/{path.stem}"): path for path in paths}
+    if len(names) < len(paths):
+        raise ValueError("--checkpoint: the same checkpoint twice")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      epilog="Other options are main.py's data options.")
-    parser.add_argument("--samples", type=int, default=20, help="training samples to measure (evenly spaced)")
+    parser.add_argument("--samples", type=int, default=20, help="samples to measure (evenly spaced)")
+    parser.add_argument("--split", choices=("train", "val"), default="train",
+                        help="val: the frames a model did not train on (raw / folder layouts: the val block)")
+    parser.add_argument("--checkpoint", type=Path, action="append", default=[],
+                        help="also score the warp with this network's prediction (repeatable)")
     args, data_argv = parser.parse_known_args(argv)
     if args.samples < 1:
         parser.error(f"--samples {args.samples}: must be >= 1")
+    for path in args.checkpoint:
+        if not path.is_file():
+            parser.error(f"--checkpoint {path}: no such file")
     import torch
 
     import options
-    from wiring import InputError, build_dataset, resolve_data_folder
+    from wiring import InputError, build_dataset, load_model, predict_batch, resolve_data_folder
     torch.set_num_threads(1)
     try:
         run_args = options.parse_args(["-m", "sparse+photo", "--no-hflip", "--jitter", "0", "-w", "0", *data_argv])
-        dataset = build_dataset(run_args, "train", "rgbd", resolve_data_folder(run_args))
+        dataset = build_dataset(run_args, args.split, "rgbd", resolve_data_folder(run_args), with_near=True)
+        if len(dataset) == 0:
+            raise InputError(f"the {args.split} split of the data is empty")
+        models = {name: load_model(path, torch.device("cpu"))[0] for name, path in model_names(args.checkpoint).items()}
     except (ValueError, InputError) as exc:
         print(f"photometric_signal.py: error: {exc}", file=sys.stderr)
         return 2
@@ -133,11 +161,13 @@ def main(argv: list[str] | None = None) -> int:
         if not bool(sample["pose_valid"]) or bool(sample.get("pose_static", False)):
             skipped += 1
             continue
-        per_sample.append(sample_errors(sample))
+        batch = {key: value[None] for key, value in sample.items() if isinstance(value, torch.Tensor)}
+        predictions = {name: predict_batch(net, batch, torch.device("cpu")) for name, net in models.items()}
+        per_sample.append(sample_errors(sample, predictions=predictions))
     print(f"{len(per_sample)} pairs measured, {skipped} static or failed poses skipped "
-          f"({len(dataset)} training samples); photometric L1 error, 0..255, lower = better")
+          f"({len(dataset)} {args.split} samples); photometric L1 error, 0..255, lower = better")
     if per_sample:
-        print(summarise(per_sample))
+        print(summarise(per_sample, models=tuple(models)))
     return 0
 
 

@@ -55,12 +55,16 @@ def test_a_translated_plane_is_warped_best_at_its_true_depth():
     pose[0, 3] = 1.0
     sample = {"rgb": rgb, "rgb_near": near, "d": sparse, "pose": pose,
               "K": torch.tensor([[30.0, 0, 20], [0, 30.0, 12], [0, 0, 1]])}
-    stats = photometric_signal.sample_errors(sample)["lidar"]
+    near_plane = torch.full((1, 1, 24, 40), 5.0)  # a network that puts the plane at half its depth
+    stats = photometric_signal.sample_errors(sample, predictions={"net": near_plane})["lidar"]
     errors = {s: stats[f"x{s:g}"] for s in photometric_signal.SCALES}
+    assert stats["net"] == pytest.approx(errors[0.5])
     assert min(errors, key=errors.get) == 1.0 and errors[1.0] < 1e-3 < errors[0.8]
     assert stats["parallax"] == pytest.approx(3.0, abs=1e-3) and stats["nowarp"] > 10 * errors[1.0]
-    table = photometric_signal.summarise([{"lidar": stats}])
-    assert "| lidar | 1 |" in table and "x1: 1" in table
+    table = photometric_signal.summarise([{"lidar": stats}], models=("net",))
+    assert "| lidar | 1 |" in table and "x1: 1" in table and "| net |" in table.splitlines()[0] + " |"
+    names = photometric_signal.model_names([Path("a/best.pth"), Path("b/best.pth"), Path("c/x.pth")])
+    assert list(names) == ["a/best", "b/best", "x"]
 
 
 def test_runs_on_a_dataset_and_refuses_a_missing_folder(tiny_root, capsys):
@@ -68,3 +72,6 @@ def test_runs_on_a_dataset_and_refuses_a_missing_folder(tiny_root, capsys):
     assert "pairs measured" in capsys.readouterr().out  # the tiny 32 x 128 frames defeat PnP: all skipped
     assert photometric_signal.main(["--data-folder", str(tiny_root / "missing"), "--samples", "2"]) == 2
     assert "missing" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        photometric_signal.main(["--data-folder", str(tiny_root), "--checkpoint", str(tiny_root / "none.pth")])
+    assert "--checkpoint" in capsys.readouterr().err
