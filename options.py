@@ -168,7 +168,8 @@ def _add_data_options(group) -> None:
                             "uniform points as beams:K keeps in that frame)")
     group.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
                        help="bottom-centred crop of train and val samples, pixels (default: 352 x 1216, or the "
-                            "largest multiples of 32 of smaller images)")
+                            "largest multiples of 32 of smaller images; 0 0 = that default even where --evaluate "
+                            "would take the checkpoint's training crop)")
     group.add_argument("-w", "--workers", type=int, default=None,
                        help="data loading worker processes (default: min(4, CPU count))")
 
@@ -518,8 +519,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):
         raise ValueError(f"--sparsify {args.sparsify!r}: expected beams:K, uniform:N or uniform_match_beams:K "
                          "(counts >= 1)")
-    if args.crop is not None and min(args.crop) < 1:
-        raise ValueError(f"--crop sizes must be >= 1, got {args.crop}")
+    if args.crop is not None and min(args.crop) < 1 and list(args.crop) != [0, 0]:
+        raise ValueError(f"--crop sizes must be >= 1 (or 0 0 for the default crop), got {args.crop}")
     if args.split is not None and min(args.split) < 1:
         raise ValueError(f"--split channels must be >= 1, got {args.split}")
     if args.photo_scales is not None and min(args.photo_scales) < 1:

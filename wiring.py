@@ -120,7 +120,8 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path,
                   require_gt=(args.train_mode.startswith("dense") if train else split != "test_completion"),
                   max_samples=args.max_train_samples if train else args.max_val_samples,
                   sparsify=args.sparsify,
-                  crop_hw=tuple(args.crop) if args.crop and split != "test_completion" else None)
+                  crop_hw=tuple(args.crop) if args.crop and min(args.crop) > 0 and split != "test_completion"
+                  else None)
     if args.cameras:
         values["cameras"] = tuple(args.cameras)
     if args.data_layout == "kitti":

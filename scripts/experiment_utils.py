@@ -88,7 +88,8 @@ def cpu_scale(n_train: int, n_epochs: int, n_val: int | None, width: int = 16,
              "-b", str(n_batch),
              "--epochs", str(n_epochs), "--max-train-samples", str(n_train), "--no-tensorboard",
              "--vis-samples", "0", "--crop", *map(str, train_crop_hw), *common, *val]
-    evaluate = [*common, *val] + ([] if eval_crop_hw is None else ["--crop", *map(str, eval_crop_hw)])
+    # --crop 0 0: the loader's default (the whole frame), not the training crop the checkpoint would pass on
+    evaluate = [*common, *val, "--crop", *map(str, eval_crop_hw or (0, 0))]
     eval_text = "the whole frame" if eval_crop_hw is None else f"crop {eval_crop_hw[0]}x{eval_crop_hw[1]}"
     return Scale("cpu", tuple(train), tuple(evaluate), width, 18,
                  f"CPU scale: synthetic set, ResNet-18 width {width}, {n_train} train samples x {n_epochs} epochs, "
@@ -215,7 +216,8 @@ class Runner:
     """Trains / evaluates configurations under ``out_dir/runs/<name>/`` and logs what it does.
 
     Every run's outcome is ``runs/<name>/result.json``; a run with that file is not repeated (so a
-    script can be re-started after an interruption and continues where it stopped).
+    script can be re-started after an interruption and continues where it stopped). A finished run
+    whose recorded evaluation options differ from the current ones is evaluated again, not retrained.
     """
 
     def __init__(self, out_dir: Path, data: Sequence[str], log: Callable[[str], None] = print):
@@ -238,12 +240,18 @@ class Runner:
         """
         run_dir = self.runs_dir / name
         result_path = run_dir / "result.json"
+        last = run_dir / "last.pth"
+        eval_argv = ["--evaluate", str(last), *self.data, *eval_args, "--val", val,
+                     "--eval-out", str(run_dir / "eval")]
         if result_path.is_file():
-            self.log(f"[skip] {name}: {result_path} exists")
-            return read_json(result_path)
+            done = read_json(result_path)
+            if done.get("eval_argv") == eval_argv:
+                self.log(f"[skip] {name}: {result_path} exists")
+                return done
+            self.log(f"[re-evaluate] {name}: the evaluation options changed")
+            return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val)
         import main
         train_argv = [*self.data, *train_args, "--val", val, "--result-dir", str(self.runs_dir), "--run-name", name]
-        last = run_dir / "last.pth"
         start = time.perf_counter()
         if last.is_file():
             self.log(f"[resume] {name}")
@@ -255,9 +263,14 @@ class Runner:
             rc = main.main(train_argv)
         if rc != 0:
             raise RuntimeError(f"training run {name} failed (main.py exit code {rc})")
-        train_s = time.perf_counter() - start
-        eval_argv = ["--evaluate", str(last), *self.data, *eval_args, "--val", val,
-                     "--eval-out", str(run_dir / "eval")]
+        return self._evaluate(name, train_argv, eval_argv, time.perf_counter() - start, val)
+
+    def _evaluate(self, name: str, train_argv: list[str], eval_argv: list[str], train_s: float,
+                  val: str) -> dict[str, Any]:
+        """Evaluate run ``name``'s last checkpoint with ``eval_argv`` and write its result.json."""
+        import main
+        run_dir = self.runs_dir / name
+        result_path = run_dir / "result.json"
         start = time.perf_counter()
         rc = main.main(eval_argv)
         if rc != 0:
@@ -282,10 +295,10 @@ class Runner:
             frame, after crop and sparsification), "results": {baseline: {region: metrics}}}.
         """
         result_path = self.runs_dir / name / "result.json"
-        if result_path.is_file():
+        argv = [*self.data, *eval_args, "--val", val]
+        if result_path.is_file() and read_json(result_path).get("argv") == argv:
             self.log(f"[skip] {name}: {result_path} exists")
             return read_json(result_path)
-        argv = [*self.data, *eval_args, "--val", val]
         self.log(f"[baselines] {name}: {command_line(argv)}")
         start = time.perf_counter()
         results, n_samples, mean_points = evaluate_baselines(argv)

@@ -499,3 +499,8 @@ def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
     assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 64 pixels"
     assert main.main(evaluate_argv + ["--crop", "32", "96"]) == 0  # given explicitly: wins
     assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 96 pixels"
+    assert main.main(evaluate_argv + ["--crop", "0", "0"]) == 0  # the loader's default: the whole 32 x 128 frame
+    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 128 pixels"
+    with pytest.raises(SystemExit):
+        main.main(evaluate_argv + ["--crop", "0", "64"])
+    assert "--crop sizes must be >= 1" in capsys.readouterr().err

@@ -336,3 +336,24 @@ def test_table3_findings_are_computed_from_the_numbers():
     (line,) = t3.findings(runs, baselines)
     assert "with the scaffold: the paper's ordering (photo worst, supervised best) does NOT hold" in line
     assert "(does not help)" in line
+
+
+def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes(tiny_root, tmp_path):
+    logged = []
+    runner = xu.Runner(tmp_path, ["--data-folder", str(tiny_root)], log=logged.append)
+    train = ["-m", "dense", "-i", "d", "-l", "18", "--width", "8", "--epochs", "1", "-b", "2", "--max-train-samples", "2",
+             "--max-val-samples", "2", "--crop", "32", "64", "--no-tensorboard", "--no-progress", "-w", "0", "--cpu",
+             "--threads", "1"]
+    common = ["--max-val-samples", "2", "--no-progress", "-w", "0", "--cpu"]
+    first = runner.train_and_evaluate("tiny", train, [*common, "--crop", "0", "0"], val="select")
+    assert logged[0].startswith("[train] tiny") and first["eval_argv"][-6:-4] == ["0", "0"]
+    whole = first["results"]["gt"]["n_images"]
+    assert runner.train_and_evaluate("tiny", train, [*common, "--crop", "0", "0"], val="select") == first
+    assert logged[-1].startswith("[skip] tiny")
+    again = runner.train_and_evaluate("tiny", train, [*common, "--crop", "32", "64"], val="select")
+    assert logged[-2].startswith("[re-evaluate] tiny") and not any(line.startswith("[train]") for line in logged[1:])
+    assert again["wall_s"]["train"] == first["wall_s"]["train"] and again["train_argv"] == first["train_argv"]
+    assert again["results"]["gt"]["n_images"] == whole and again["results"]["gt"]["rmse"] != first["results"]["gt"]["rmse"]
+    base = runner.baselines("fills", [*common, "--crop", "0", "0"], val="select")
+    assert runner.baselines("fills", [*common, "--crop", "0", "0"], val="select") == base
+    assert runner.baselines("fills", [*common, "--crop", "32", "64"], val="select")["argv"][-4:-2] == ["32", "64"]
