@@ -14,16 +14,20 @@ from tests.conftest import realdata
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "checkpoints" / "real_kitti_rgbd_ipbasic.pth"
+KITTI_SCALE = REPO / "checkpoints" / "synthetic_kitti_scale_d_select.pth"
 sys.path.insert(0, str(REPO / "scripts"))
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def test_shipped_checkpoint_is_small_and_weights_only():
-    assert SHIPPED.is_file() and SHIPPED.stat().st_size <= 20e6
-    state = torch.load(SHIPPED, map_location="cpu", weights_only=True)
+@pytest.mark.parametrize("path,modality,head", [(SHIPPED, "rgbd", "residual"), (KITTI_SCALE, "d", "select")])
+def test_shipped_checkpoints_are_small_and_weights_only(path, modality, head):
+    assert path.is_file() and path.stat().st_size <= 20e6
+    state = torch.load(path, map_location="cpu", weights_only=True)
     assert set(state) >= {"model", "model_config", "note", "trained_on"} and "optimizer" not in state
-    assert state["model_config"]["scaffold"] == "ipbasic" and state["model_config"]["modality"] == "rgbd"
+    config = state["model_config"]
+    assert config["scaffold"] == "ipbasic" and config["modality"] == modality
+    assert config.get("scaffold_head", "residual") == head
     assert "crop" not in state["args"] and "data_folder" not in state["args"]  # nothing to inherit
 
 
@@ -41,7 +45,19 @@ def test_shipped_checkpoint_on_the_real_frames_with_semi_dense_gt():
         assert model["rmse"] != ip_basic["rmse"]
 
 
-def test_predict_on_a_real_raw_frame_agrees_with_its_lidar(tmp_path):
+def test_kitti_scale_checkpoint_beats_ip_basic_on_the_real_frames():
+    """Measured when shipped (README): trained on the KITTI-scale synthetic world only, it is below IP-Basic
+    in RMSE and MAE on both splits (by 0.1-2 %: a regression guard, not the issue's 5 % target)."""
+    import evaluate_real
+    data = realdata("kitti_dc_gt")
+    for val in ("full", "select"):
+        results = evaluate_real.evaluate_split([KITTI_SCALE], data, val, threads=1)
+        model, ip_basic = results[KITTI_SCALE.stem], results["ip_basic"]
+        assert model["rmse"] < ip_basic["rmse"] and model["mae"] < ip_basic["mae"], (val, model, ip_basic)
+
+
+@pytest.mark.parametrize("checkpoint", [SHIPPED, KITTI_SCALE], ids=["rgbd", "d"])
+def test_predict_on_a_real_raw_frame_agrees_with_its_lidar(tmp_path, checkpoint):
     """--predict with the shipped weights on a real frame the network never saw in training
     (udacity frame 39, the val block), the LiDAR projected with the same day's calibration."""
     from dataloaders.calibration import image_size, velo_to_image
@@ -53,10 +69,10 @@ def test_predict_on_a_real_raw_frame_agrees_with_its_lidar(tmp_path):
     sparse = project_velodyne(load_velodyne_bin(frames / "velodyne_points" / "data" / "0000000039.bin"), P,
                               image_size(cam_to_cam, "image_02"))
     write_depth_png(tmp_path / "lidar.png", sparse)
-    rgb = frames / "image_02" / "data" / "0000000039.png"
-    assert main.main(["--predict", str(SHIPPED), "--rgb", str(rgb), "--sparse", str(tmp_path / "lidar.png"),
+    rgb = ["--rgb", str(frames / "image_02" / "data" / "0000000039.png")] if checkpoint == SHIPPED else []
+    assert main.main(["--predict", str(checkpoint), *rgb, "--sparse", str(tmp_path / "lidar.png"),
                       "--intrinsics", str(cam_to_cam), "--out", str(tmp_path / "out"), "--cpu"]) == 0
-    depth = read_depth_png(tmp_path / "out" / "0000000039_depth.png")
+    depth = read_depth_png(tmp_path / "out" / f"{'0000000039' if rgb else 'lidar'}_depth.png")  # named after its input
     lidar = read_depth_png(tmp_path / "lidar.png")
     valid = lidar > 0
     assert depth.shape == lidar.shape and (depth > 0).all()
