@@ -55,9 +55,11 @@ def scaffold_fill(sparse, kind: str):
 # The select head (--scaffold-head select): the network also chooses among the LiDAR depths near
 # each pixel. On real KITTI frames ~90 % of IP-Basic's squared error sits in the 1 % of pixels at
 # object boundaries, where its dilation spreads the near object over the background; an oracle that
-# picks the best LiDAR depth of a 9 x 9 window halves the RMSE there. A multiplicative residual has
-# to move such a pixel by a factor 2-5, which an L1-trained network does not do; choosing the far
-# (or near) depth of its window is one softmax away.
+# picks, per pixel, the LiDAR depth of its 9 x 9 window closest to the GT cuts IP-Basic's RMSE by a
+# third. A multiplicative residual has to move such a pixel by a factor 2-5, which the L1-trained
+# residual networks here did not learn to do; choosing the far (or near) depth of its window is one
+# softmax away. (Measured: it trains, but at the budgets of this project it has not beaten the
+# residual head; README, "Beyond the paper".)
 #
 #   m     = sum_k w_k c_k,            w = softmax(z) over K candidates, c_0 = the scaffold
 #   depth = (s + g (m - s)) x exp(r), g = clamp(g_raw, 0, 1) with a straight-through gradient
