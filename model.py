@@ -44,7 +44,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scaffold import SCAFFOLD_HEADS, SCAFFOLDS, local_candidates, n_candidates, scaffold_fill, select_depth
+from scaffold import (SCAFFOLD_HEADS, SCAFFOLDS, apply_residual, local_candidates, n_candidates, scaffold_fill,
+                      select_depth)
 
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
 BLOCKS_PER_STAGE = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -449,7 +450,7 @@ class DepthCompletionNet(nn.Module):
             if self.select:
                 depth = select_depth(base, candidates, raw.float())
             else:
-                depth = base * torch.exp(raw.float().clamp(-5.0, 5.0))
+                depth = apply_residual(base, raw.float())
             return depth if self.training else depth.clamp(min=self.min_depth)  # exact: the fill itself
         if self.training:
             return depth

@@ -143,7 +143,7 @@ def run_predict(args: Namespace) -> int:
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = visualize.colorize_depth(depth, max_depth, args.colormap)
         visualize.save_image(out / f"{stem}_depth_color.png",
-                          visualize.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
+                             visualize.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
         scale = f"colour 0-{max_depth:.3g} m, near = {args.colormap}'s hot end"
         if K is None:
             print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale})")

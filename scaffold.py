@@ -69,6 +69,13 @@ def scaffold_fill(sparse, kind: str):
 # freeze those that step below 0 on the first update).
 
 SCAFFOLD_HEADS = ("residual", "select")
+MAX_LOG_RESIDUAL = 5.0  # |r| clamp: a factor e^5 ~ 150 either way, keeps exp finite in any dtype
+
+
+def apply_residual(base, residual):
+    """``base x exp(r)``: N x 1 x H x W metres from the base depth and the log-depth correction ``r``."""
+    import torch
+    return base * torch.exp(residual.clamp(-MAX_LOG_RESIDUAL, MAX_LOG_RESIDUAL))
 SELECT_WINDOWS = (5, 9, 15)  # pixels: the windows whose farthest and nearest LiDAR depths are candidates
 
 
@@ -115,4 +122,4 @@ def select_depth(scaffold, candidates, raw):
     residual, gate_raw, logits = raw[:, :1], raw[:, 1:2], raw[:, 2:]
     gate = gate_raw + (gate_raw.clamp(0.0, 1.0) - gate_raw).detach()
     mixed = (torch.softmax(logits, dim=1) * candidates).sum(dim=1, keepdim=True)
-    return (scaffold + gate * (mixed - scaffold)) * torch.exp(residual.clamp(-5.0, 5.0))
+    return apply_residual(scaffold + gate * (mixed - scaffold), residual)

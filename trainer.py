@@ -634,7 +634,7 @@ class Trainer:
         gt_column = ("dense GT (synthetic)" if "gt_dense" in batch else
                      self.val_gt_title() + " (scored)" if gt is not None else "no GT")
         grid = visualize.comparison_grid(rows, self.vis_max_depth, self.args.colormap,
-                                      titles=(*visualize.GRID_TITLES[:3], gt_column))
+                                         titles=(*visualize.GRID_TITLES[:3], gt_column))
         visualize.save_image(self.run_dir / "images" / f"epoch_{self.epoch:03d}.png", grid)
         self.writer.image("val/comparison", grid, self.epoch)
 

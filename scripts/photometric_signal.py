@@ -66,13 +66,11 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES,
     fill = torch.from_numpy(ip_basic_fill(sparse))[None, None]
     rgb, near = sample["rgb"][None].float(), sample["rgb_near"][None].float()
     pose, K = sample["pose"][None].float(), sample["K"][None].float()
-    depths = {f"x{s:g}": fill * s for s in scales}
-    if "gt_dense" in sample:
+    depths = {**{f"x{s:g}": fill * s for s in scales}, **(predictions or {})}
+    if "gt_dense" in sample:  # every depth on the GT's pixels, so all rows score the same pixels
         gt = sample["gt_dense"][None].float()
         depths = {name: torch.where(gt > 0, d, torch.zeros_like(d)) for name, d in depths.items()}
         depths["gt"] = gt
-    for name, depth in (predictions or {}).items():
-        depths[name] = torch.where(gt > 0, depth, torch.zeros_like(depth)) if "gt_dense" in sample else depth
     errors, valid = {}, torch.ones_like(fill, dtype=torch.bool)
     for name, depth in depths.items():
         warped, ok = inverse_warp(near, depth, pose, K)
@@ -141,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         if not path.is_file():
             parser.error(f"--checkpoint {path}: no such file")
     import torch
+    from torch.utils.data import default_collate
 
     import options
     from wiring import InputError, build_dataset, load_model, predict_batch, resolve_data_folder
@@ -161,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         if not bool(sample["pose_valid"]) or bool(sample.get("pose_static", False)):
             skipped += 1
             continue
-        batch = {key: value[None] for key, value in sample.items() if isinstance(value, torch.Tensor)}
+        batch = default_collate([sample])
         predictions = {name: predict_batch(net, batch, torch.device("cpu")) for name, net in models.items()}
         per_sample.append(sample_errors(sample, predictions=predictions))
     print(f"{len(per_sample)} pairs measured, {skipped} static or failed poses skipped "

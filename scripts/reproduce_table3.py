@@ -6,7 +6,7 @@
 Trains the rgbd network three ways -- photometric loss only (``-m photo``), self-supervised
 (``-m sparse+photo``: sparse LiDAR + photometric + smoothness) and supervised (``-m dense``: semi-dense
 GT) -- plus rows beyond the paper: self-supervised with ``--drop-input-points 0.5 --w-smooth 0.5``
-(the quick start's training aids), and the four modes again refining the IP-Basic fill (``--scaffold
+(the previous quick start's training aids), and the four modes again refining the IP-Basic fill (``--scaffold
 ipbasic``; the self-supervised ones at lr 2e-4, a tenth of the others: they start from a good depth
 map and larger steps leave it; ``-m sparse`` with the scaffold is the control that says whether the
 photometric term earns its place), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
 CPU_DEFAULTS = {"train_samples": 200, "epochs": 6, "val_samples": 50}
-# Beyond the paper: the training aids of the README's quick start (main.py --help, "loss").
+# Beyond the paper: the training aids of the README's previous quick start (main.py --help, "loss").
 AIDS = ("--drop-input-points", "0.5", "--w-smooth", "0.5")
 SCAFFOLD_SELF = ("--scaffold", "ipbasic", "--lr", "2e-4")  # the last --lr wins over the scale's
 # (run key, train mode, title, paper KITTI val RMSE in mm (Table 3) or None, extra main.py options)
