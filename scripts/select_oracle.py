@@ -1,0 +1,108 @@
+"""How much a per-pixel choice among nearby LiDAR depths could gain over IP-Basic (an upper bound).
+
+    .venv/bin/python scripts/select_oracle.py         # ../shared/realdata/kitti_dc_gt, both splits
+    .venv/bin/python scripts/select_oracle.py --data-folder D --splits full --out docs/results/real
+
+For every frame with semi-dense GT of a folder in the official KITTI depth-completion layout, three
+predictions are scored with the devkit metrics (RMSE / MAE in mm, means over frames):
+
+- ``ip_basic``: the scaffold (IP-Basic fast, extrapolated, Gaussian blur);
+- ``oracle_select``: per pixel, the candidate of the select head (``scaffold.local_candidates``: the
+  fill and the farthest / nearest LiDAR depth of 5, 9 and 15 px windows) closest to the GT;
+- ``oracle_5px``: the same over the fill and the 5 px pair only.
+
+An oracle sees the GT: it bounds what ``--scaffold-head select`` could reach with a perfect choice,
+it is not a method. The gap between the bound and what a trained network reaches says whether the
+candidates or the learning of the choice is what limits it (README, "Beyond the paper").
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SPLITS = {"full": "val", "select": "select"}
+PREDICTORS = ("ip_basic", "oracle_select", "oracle_5px")
+
+
+def oracle_pick(candidates, gt):
+    """Per pixel, the candidate closest to the GT.
+
+    Args:
+        candidates: N x K x H x W metres.
+        gt: N x 1 x H x W metres (0 = no GT; there the first candidate is kept).
+    Returns:
+        N x 1 x H x W metres.
+    """
+    import torch
+    error = (candidates - gt).abs()
+    error[:, 1:] = torch.where(gt > 0, error[:, 1:], torch.full_like(error[:, 1:], float("inf")))
+    return candidates.gather(1, error.argmin(dim=1, keepdim=True))
+
+
+def score_split(data_folder: Path, val: str) -> dict[str, dict]:
+    """{predictor: devkit means} over the frames of ``val`` ("full" / "select")."""
+    import options
+    from metrics import MetricAccumulator
+    from scaffold import local_candidates, scaffold_fill
+    from wiring import build_dataset
+    args = options.parse_args(["--data-folder", str(data_folder), "--val", val, "-i", "d", "-w", "0"])
+    dataset = build_dataset(args, SPLITS[val], "d", data_folder)
+    accumulators = {name: MetricAccumulator() for name in PREDICTORS}
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        sparse, gt = sample["d"][None].float(), sample["gt"][None].float()
+        fill = scaffold_fill(sparse, "ipbasic")
+        candidates = local_candidates(sparse, fill)
+        predictions = {"ip_basic": fill, "oracle_select": oracle_pick(candidates, gt),
+                       "oracle_5px": oracle_pick(candidates[:, :3], gt)}
+        for name, pred in predictions.items():
+            accumulators[name].add(pred[0], gt[0])
+    return {name: accumulator.mean() for name, accumulator in accumulators.items()}
+
+
+def table(results: dict[str, dict[str, dict]]) -> str:
+    """Markdown: split, predictor, frames, RMSE / MAE (mm) and the change vs IP-Basic."""
+    lines = ["| split | predictor | frames | RMSE (mm) | MAE (mm) | RMSE vs IP-Basic | MAE vs IP-Basic |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for split, predictors in results.items():
+        ref = predictors["ip_basic"]
+        for name, m in predictors.items():
+            change = [f"{100 * (m[k] / ref[k] - 1):+.1f} %" for k in ("rmse", "mae")]
+            lines.append(f"| {split} | {name} | {m['n_images']} | {m['rmse']:.0f} | {m['mae']:.0f} | "
+                         f"{change[0]} | {change[1]} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data-folder", type=Path, default=REPO.parent / "shared" / "realdata" / "kitti_dc_gt",
+                        help="KITTI depth-completion layout with semi-dense GT")
+    parser.add_argument("--splits", nargs="+", choices=sorted(SPLITS), default=["full", "select"])
+    parser.add_argument("--out", type=Path, default=None, help="folder for select_oracle.md / .json")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    if not args.data_folder.is_dir():
+        parser.error(f"--data-folder {args.data_folder}: no such folder")
+    import torch
+    torch.set_num_threads(args.threads)
+    from wiring import InputError
+    try:
+        results = {val: score_split(args.data_folder, val) for val in args.splits}
+    except InputError as exc:
+        parser.error(str(exc))
+    text = table(results)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "select_oracle.md").write_text(text + "\n")
+        (args.out / "select_oracle.json").write_text(json.dumps(results, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
