@@ -46,27 +46,36 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
     return results
 
 
-def table(results: dict[str, dict[str, dict]]) -> str:
-    """Markdown table: split, predictor, metrics and the RMSE / MAE change vs IP-Basic."""
-    lines = ["| split | predictor | frames | RMSE (mm) | MAE (mm) | iRMSE (1/km) | iMAE (1/km) | RMSE vs IP-Basic | MAE vs IP-Basic |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+COLUMNS = {"rmse": ("RMSE (mm)", 0), "mae": ("MAE (mm)", 0), "irmse": ("iRMSE (1/km)", 2), "imae": ("iMAE (1/km)", 2)}
+
+
+def table(results: dict[str, dict[str, dict]], keys: tuple[str, ...] = KEYS) -> str:
+    """Markdown table: split, predictor, frames, the metrics ``keys`` and the RMSE / MAE change vs IP-Basic."""
+    titles = " | ".join(COLUMNS[k][0] for k in keys)
+    lines = [f"| split | predictor | frames | {titles} | RMSE vs IP-Basic | MAE vs IP-Basic |",
+             "| --- | --- | --- | " + "--- | " * len(keys) + "--- | --- |"]
     for split, predictors in results.items():
         ref = predictors["ip_basic"]
         for name, m in predictors.items():
+            values = " | ".join(f"{m[k]:.{COLUMNS[k][1]}f}" for k in keys)
             change = [f"{100 * (m[k] / ref[k] - 1):+.1f} %" for k in ("rmse", "mae")]
-            lines.append(f"| {split} | {name} | {m['n_images']} | {m['rmse']:.0f} | {m['mae']:.0f} | "
-                         f"{m['irmse']:.2f} | {m['imae']:.2f} | {change[0]} | {change[1]} |")
+            lines.append(f"| {split} | {name} | {m['n_images']} | {values} | {change[0]} | {change[1]} |")
     return "\n".join(lines)
+
+
+def add_frame_options(parser: argparse.ArgumentParser, out_stem: str) -> None:
+    """--data-folder (the real frames by default), --splits, --out (for OUT_STEM.md / .json), --threads."""
+    parser.add_argument("--data-folder", type=Path, default=REPO.parent / "shared" / "realdata" / "kitti_dc_gt",
+                        help="KITTI depth-completion layout with val and val_selection_cropped GT")
+    parser.add_argument("--splits", nargs="+", choices=sorted(SPLITS), default=["full", "select"])
+    parser.add_argument("--out", type=Path, default=None, help=f"folder for {out_stem}.md / .json")
+    parser.add_argument("--threads", type=int, default=2)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path, help="checkpoints to score")
-    parser.add_argument("--data-folder", type=Path, default=REPO.parent / "shared" / "realdata" / "kitti_dc_gt",
-                        help="KITTI depth-completion layout with val and val_selection_cropped GT")
-    parser.add_argument("--splits", nargs="+", choices=sorted(SPLITS), default=["full", "select"])
-    parser.add_argument("--out", type=Path, default=None, help="folder for real_frames.md / .json")
-    parser.add_argument("--threads", type=int, default=2)
+    add_frame_options(parser, "real_frames")
     args = parser.parse_args(argv)
     for path in args.checkpoints:
         if not path.is_file():

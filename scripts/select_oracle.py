@@ -25,7 +25,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-SPLITS = {"full": "val", "select": "select"}
 PREDICTORS = ("ip_basic", "oracle_select", "oracle_5px")
 
 
@@ -47,6 +46,7 @@ def oracle_pick(candidates, gt):
 def score_split(data_folder: Path, val: str) -> dict[str, dict]:
     """{predictor: devkit means} over the frames of ``val`` ("full" / "select")."""
     import options
+    from evaluate_real import SPLITS
     from metrics import MetricAccumulator
     from scaffold import local_candidates, scaffold_fill
     from wiring import build_dataset
@@ -65,26 +65,10 @@ def score_split(data_folder: Path, val: str) -> dict[str, dict]:
     return {name: accumulator.mean() for name, accumulator in accumulators.items()}
 
 
-def table(results: dict[str, dict[str, dict]]) -> str:
-    """Markdown: split, predictor, frames, RMSE / MAE (mm) and the change vs IP-Basic."""
-    lines = ["| split | predictor | frames | RMSE (mm) | MAE (mm) | RMSE vs IP-Basic | MAE vs IP-Basic |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    for split, predictors in results.items():
-        ref = predictors["ip_basic"]
-        for name, m in predictors.items():
-            change = [f"{100 * (m[k] / ref[k] - 1):+.1f} %" for k in ("rmse", "mae")]
-            lines.append(f"| {split} | {name} | {m['n_images']} | {m['rmse']:.0f} | {m['mae']:.0f} | "
-                         f"{change[0]} | {change[1]} |")
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
+    from evaluate_real import add_frame_options, table
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data-folder", type=Path, default=REPO.parent / "shared" / "realdata" / "kitti_dc_gt",
-                        help="KITTI depth-completion layout with semi-dense GT")
-    parser.add_argument("--splits", nargs="+", choices=sorted(SPLITS), default=["full", "select"])
-    parser.add_argument("--out", type=Path, default=None, help="folder for select_oracle.md / .json")
-    parser.add_argument("--threads", type=int, default=2)
+    add_frame_options(parser, "select_oracle")
     args = parser.parse_args(argv)
     if not args.data_folder.is_dir():
         parser.error(f"--data-folder {args.data_folder}: no such folder")
@@ -95,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         results = {val: score_split(args.data_folder, val) for val in args.splits}
     except InputError as exc:
         parser.error(str(exc))
-    text = table(results)
+    text = table(results, keys=("rmse", "mae"))
     print(text)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
