@@ -72,16 +72,22 @@ def add_frame_options(parser: argparse.ArgumentParser, out_stem: str) -> None:
     parser.add_argument("--threads", type=int, default=2)
 
 
+def parse_frame_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; a missing --data-folder is refused in one line (rc 2) before any work starts."""
+    args = parser.parse_args(argv)
+    if not args.data_folder.is_dir():
+        parser.error(f"--data-folder {args.data_folder}: no such folder")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path, help="checkpoints to score")
     add_frame_options(parser, "real_frames")
-    args = parser.parse_args(argv)
+    args = parse_frame_args(parser, argv)
     for path in args.checkpoints:
         if not path.is_file():
             parser.error(f"checkpoint {path}: no such file")
-    if not args.data_folder.is_dir():
-        parser.error(f"--data-folder {args.data_folder}: no such folder")
     results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads) for val in args.splits}
     text = table(results)
     print(text)

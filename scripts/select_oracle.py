@@ -39,9 +39,8 @@ def oracle_pick(candidates, gt):
         N x 1 x H x W metres.
     """
     import torch
-    error = (candidates - gt).abs()
-    error[:, 1:] = torch.where(gt > 0, error[:, 1:], torch.full_like(error[:, 1:], float("inf")))
-    return candidates.gather(1, error.argmin(dim=1, keepdim=True))
+    nearest = (candidates - gt).abs().argmin(dim=1, keepdim=True)
+    return candidates.gather(1, torch.where(gt > 0, nearest, torch.zeros_like(nearest)))
 
 
 def score_split(data_folder: Path, val: str) -> dict[str, dict]:
@@ -67,12 +66,10 @@ def score_split(data_folder: Path, val: str) -> dict[str, dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from evaluate_real import add_frame_options, table
+    from evaluate_real import add_frame_options, parse_frame_args, table
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_frame_options(parser, "select_oracle")
-    args = parser.parse_args(argv)
-    if not args.data_folder.is_dir():
-        parser.error(f"--data-folder {args.data_folder}: no such folder")
+    args = parse_frame_args(parser, argv)
     import torch
     torch.set_num_threads(args.threads)
     from wiring import InputError
