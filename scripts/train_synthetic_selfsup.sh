@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The converged self-supervised CPU recipe on the embedded synthetic world, recorded as a script.
+#
+#   bash scripts/train_synthetic_selfsup.sh [RESULT_DIR]
+#
+# ResNet-18 width 16, rgbd, trained without any GT (-m sparse+photo: the sparse LiDAR term, the
+# photometric term through the PnP pose, second-order smoothness), refining the IP-Basic fill
+# (--scaffold ipbasic); all 400 training samples, 12 epochs, lr 5e-4 halved every 4 epochs, photometric
+# weight 10 (the paper's 0.1 leaves the region above the LiDAR to the smoothness term: README, "The
+# photometric weight"); validation on 40 val_selection_cropped frames; --final-eval scores best.pth beside
+# nearest fill and IP-Basic (semi-dense GT, dense GT over the frame, top region). Then the convergence
+# rule (scripts/convergence.py: the last quarter of the epochs within 3 % of each other).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-results}
+PY=${PYTHON:-.venv/bin/python}
+"$PY" main.py --train-mode sparse+photo --input rgbd --layers 18 --width 16 --lr 5e-4 --lr-step 4 --epochs 12 \
+  --max-val-samples 40 --scaffold ipbasic --w-photo 10 --no-progress --result-dir "$OUT" \
+  --run-name synthetic_selfsup --final-eval
+"$PY" scripts/convergence.py "$OUT/synthetic_selfsup/val.csv"
