@@ -13,7 +13,9 @@ Datasets: the embedded synthetic KITTI set (``static``: parked cars only) and th
 Variants: ``paper`` (every switch off), one switch each (``ssim``, ``min_reproj``, ``automask``,
 ``edge1``, ``outlier``, ``smooth05`` = ``--w-smooth 0.5``, ``drop05`` = ``--drop-input-points 0.5``)
 and the preset ``ours`` (``--loss-preset ours``). Every run starts with ``--init-depth auto`` (an
-initialisation, not a loss: it lets 60-step runs reach the scene's depth range).
+initialisation, not a loss: it lets 60-step runs reach the scene's depth range), or, with
+``--scaffold ipbasic``, from the IP-Basic fill (the quick start's network; then pass its ``--lr 5e-4
+--w-photo 10`` and a separate ``--out``).
 
 ``--time-steps N`` times one training step (forward, loss, backward, Adam) of every variant on the
 same real batch, interleaving the variants over N rounds (medians), so that the load of other
@@ -77,6 +79,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--lr-step", type=int, default=100, help="epochs between learning-rate decays")
     parser.add_argument("--lr-gamma", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scaffold", choices=("none", "nearest", "ipbasic"), default="none",
+                        help="refine a classical fill (main.py --scaffold); replaces --init-depth auto")
+    parser.add_argument("--w-photo", type=float, default=None,
+                        help="photometric weight of every variant (default: main.py's, the paper's 0.1)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each training")
     parser.add_argument("--workers", type=int, default=1, help="data loading workers of each training")
     parser.add_argument("--time-steps", type=int, default=0, metavar="N",
@@ -98,8 +104,11 @@ def dataset_root(name: str, args: argparse.Namespace) -> Path:
 
 def train_argv(data_folder: Path, result_dir: Path, variant: str, args: argparse.Namespace) -> list[str]:
     """main.py command line of one run."""
+    start = ["--init-depth", "auto"] if args.scaffold == "none" else ["--scaffold", args.scaffold]
+    if args.w_photo is not None:
+        start += ["--w-photo", f"{args.w_photo:g}"]
     return ["--data-folder", str(data_folder), "--result-dir", str(result_dir), "--run-name", variant,
-            "-m", "sparse+photo", "-i", "rgbd", "-l", "18", "--width", str(args.width), "--init-depth", "auto",
+            "-m", "sparse+photo", "-i", "rgbd", "-l", "18", "--width", str(args.width), *start,
             "-b", str(args.batch_size), "--epochs", str(args.epochs), "--lr", f"{args.lr:g}",
             "--lr-step", str(args.lr_step), "--lr-gamma", f"{args.lr_gamma:g}", "--seed", str(args.seed),
             "--max-train-samples", str(args.max_train_samples), "--max-val-samples", str(args.max_val_samples),

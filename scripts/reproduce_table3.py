@@ -9,7 +9,7 @@ GT) -- plus rows beyond the paper: self-supervised with ``--drop-input-points 0.
 (the previous quick start's training aids), and the four modes again refining the IP-Basic fill (``--scaffold
 ipbasic``; the self-supervised ones at lr 2e-4, a tenth of the others: they start from a good depth
 map and larger steps leave it; ``-m sparse`` with the scaffold is the control that says whether the
-photometric term earns its place), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
+photometric term earns its place, at the paper's weight and at ``--w-photo 10``), and evaluates each last checkpoint on the validation selection, with the nearest-neighbour fill
 and IP-Basic on the same frames. On the synthetic set three regions are scored: (a) the semi-dense GT
 (the paper's protocol), (b) the dense GT over the whole frame, (c) the dense GT above the topmost
 semi-dense GT row, where the paper argues (a) underrates self-supervision. Writes
@@ -36,6 +36,8 @@ METHODS = (("photo", "photo", "photometric only", 1901, ()),
            ("photo+scaffold", "photo", "photometric only + scaffold (ours)", None, SCAFFOLD_SELF),
            ("sparse+scaffold", "sparse", "sparse LiDAR only + scaffold (ours, control)", None, SCAFFOLD_SELF),
            ("sparse+photo+scaffold", "sparse+photo", "self-supervised + scaffold (ours)", None, SCAFFOLD_SELF),
+           ("sparse+photo+scaffold+w10", "sparse+photo", "self-supervised + scaffold, w_photo 10 (ours)", None,
+            (*SCAFFOLD_SELF, "--w-photo", "10")),
            ("dense+scaffold", "dense", "supervised + scaffold, L1 (ours)", None, ("--scaffold", "ipbasic", "-c", "l1")))
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae")
 
@@ -94,9 +96,10 @@ def findings(runs: dict, baselines: dict) -> list[str]:
             ratio = rmse["sparse+photo"] / rmse["dense"]
             line += (f"; self-supervised / supervised = {ratio:.2f} (on (a) {ratio_a:.2f}): "
                      f"the gap {'shrinks' if ratio < ratio_a else 'does not shrink'} away from the semi-dense GT")
-        gain = rmse["sparse+photo+scaffold"] / rmse["sparse+scaffold"] - 1
-        line += (f"; the photometric term with the scaffold: sparse+photo vs sparse {100 * gain:+.1f} % RMSE "
-                 f"({'earns its place' if gain < 0 else 'does not help'})")
+        for key, weight in (("sparse+photo+scaffold", "0.1"), ("sparse+photo+scaffold+w10", "10")):
+            gain = rmse[key] / rmse["sparse+scaffold"] - 1
+            line += (f"; the photometric term (w_photo {weight}) with the scaffold: sparse+photo vs sparse "
+                     f"{100 * gain:+.1f} % RMSE ({'earns its place' if gain < 0 else 'does not help'})")
         for key in ("ip_basic", "nearest"):
             baseline = (baselines["results"][key].get(region) or {}).get("rmse")
             if baseline is not None:

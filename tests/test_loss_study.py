@@ -31,6 +31,15 @@ def test_every_variant_is_a_valid_sparse_photo_run_with_its_switch(tmp_path):
         assert all(getattr(a, key) == getattr(paper, key) for key in same), variant
 
 
+def test_the_scaffold_study_starts_every_variant_from_the_fill_with_its_photometric_weight(tmp_path):
+    args = loss_study.parse_args(["--out", str(tmp_path), "--scaffold", "ipbasic", "--w-photo", "10", "--lr", "5e-4"])
+    for variant in loss_study.VARIANTS:
+        parsed = options.parse_args(loss_study.train_argv(tmp_path, tmp_path / "runs", variant, args))
+        assert (parsed.scaffold, parsed.init_depth, parsed.w_photo, parsed.lr) == ("ipbasic", 0.0, 10.0, 5e-4), variant
+    default = options.parse_args(loss_study.train_argv(tmp_path, tmp_path / "runs", "paper", loss_study.parse_args([])))
+    assert (default.scaffold, default.w_photo) == ("none", 0.1)
+
+
 def test_step_times_leave_the_pose_computing_first_epoch_out_of_data_time():
     rows = [{"n_steps": "10", "time_compute": "2.0", "time_data": "5.0"},
             {"n_steps": "30", "time_compute": "1.0", "time_data": "0.1"}]

@@ -321,13 +321,15 @@ def test_convergence_rule_on_a_val_csv(tmp_path, capsys):
 def test_table3_findings_are_computed_from_the_numbers():
     import reproduce_table3 as t3
     rmse = {"photo": 5000, "sparse+photo": 3500, "sparse+photo+aids": 3000, "dense": 2500,
-            "photo+scaffold": 3100, "sparse+scaffold": 2900, "sparse+photo+scaffold": 2800, "dense+scaffold": 2000}
+            "photo+scaffold": 3100, "sparse+scaffold": 2900, "sparse+photo+scaffold": 2800,
+            "sparse+photo+scaffold+w10": 3000, "dense+scaffold": 2000}
     runs = {key: {"results": {"gt": {"rmse": value}}} for key, value in rmse.items()}
     baselines = {"results": {"ip_basic": {"gt": {"rmse": 3067}}, "nearest": {"gt": {"rmse": 3231}}}}
     (line,) = t3.findings(runs, baselines)
     assert "the paper's networks: the paper's ordering (photo worst, supervised best) holds" in line
     assert "with the scaffold: the paper's ordering (photo worst, supervised best) holds" in line
-    assert "sparse+photo vs sparse -3.4 % RMSE (earns its place)" in line
+    assert "(w_photo 0.1) with the scaffold: sparse+photo vs sparse -3.4 % RMSE (earns its place)" in line
+    assert "(w_photo 10) with the scaffold: sparse+photo vs sparse +3.4 % RMSE (does not help)" in line
     assert "IP-Basic 3067 mm is beaten by " in line and "photometric only 5000" in line
     beaten = line.split("IP-Basic 3067 mm is beaten by ")[1].split(";")[0]
     assert "photometric only + scaffold" not in beaten and "supervised + scaffold" in beaten
@@ -335,7 +337,7 @@ def test_table3_findings_are_computed_from_the_numbers():
     runs["photo+scaffold"]["results"]["gt"]["rmse"] = 2000
     (line,) = t3.findings(runs, baselines)
     assert "with the scaffold: the paper's ordering (photo worst, supervised best) does NOT hold" in line
-    assert "(does not help)" in line
+    assert "(w_photo 0.1) with the scaffold: sparse+photo vs sparse +1.7 % RMSE (does not help)" in line
 
 
 def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes(tiny_root, tmp_path):
