@@ -5,7 +5,7 @@
 #
 # ResNet-18 width 16, rgbd, trained without any GT (-m sparse+photo: the sparse LiDAR term, the
 # photometric term through the PnP pose, second-order smoothness), refining the IP-Basic fill
-# (--scaffold ipbasic); all 400 training samples, 12 epochs, lr 5e-4 halved every 4 epochs, photometric
+# (--scaffold ipbasic); all 400 training samples, 12 epochs, lr 2e-4 halved every 4 epochs, photometric
 # weight 10 (the paper's 0.1 leaves the region above the LiDAR to the smoothness term: README, "The
 # photometric weight"); validation on 40 val_selection_cropped frames; --final-eval scores best.pth beside
 # nearest fill and IP-Basic (semi-dense GT, dense GT over the frame, top region). Then the convergence
@@ -14,7 +14,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-results}
 PY=${PYTHON:-.venv/bin/python}
-"$PY" main.py --train-mode sparse+photo --input rgbd --layers 18 --width 16 --lr 5e-4 --lr-step 4 --epochs 12 \
+"$PY" main.py --train-mode sparse+photo --input rgbd --layers 18 --width 16 --lr 2e-4 --lr-step 4 --epochs 12 \
   --max-val-samples 40 --scaffold ipbasic --w-photo 10 --no-progress --result-dir "$OUT" \
   --run-name synthetic_selfsup --final-eval
 "$PY" scripts/convergence.py "$OUT/synthetic_selfsup/val.csv"
