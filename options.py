@@ -252,7 +252,9 @@ def _add_training_options(group) -> None:
 def _add_loss_options(group) -> None:
     group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2"),
                        help="depth loss (dense / sparse modes)")
-    group.add_argument("--w-photo", type=float, default=0.1, help="photometric loss weight (beta1)")
+    group.add_argument("--w-photo", type=float, default=0.1,
+                       help="photometric loss weight (beta1; the paper's 0.1; with --scaffold the quick start "
+                            "uses 10: README, 'The photometric weight')")
     group.add_argument("--w-smooth", type=float, default=None,
                        help="smoothness loss weight (beta2; default 0.1, or the --loss-preset's)")
     group.add_argument("--photo-scales", type=int, nargs="+", default=None, metavar="S",
