@@ -43,6 +43,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 import options  # noqa: E402  (no torch import)
+from scaffold import SCAFFOLDS  # noqa: E402  (no torch import)
 
 VARIANTS = {
     "paper": [],
@@ -79,7 +80,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--lr-step", type=int, default=100, help="epochs between learning-rate decays")
     parser.add_argument("--lr-gamma", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--scaffold", choices=("none", "nearest", "ipbasic"), default="none",
+    parser.add_argument("--scaffold", choices=SCAFFOLDS, default="none",
                         help="refine a classical fill (main.py --scaffold); replaces --init-depth auto")
     parser.add_argument("--w-photo", type=float, default=None,
                         help="photometric weight of every variant (default: main.py's, the paper's 0.1)")

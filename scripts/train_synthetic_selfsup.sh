@@ -6,8 +6,8 @@
 # ResNet-18 width 16, rgbd, trained without any GT (-m sparse+photo: the sparse LiDAR term, the
 # photometric term through the PnP pose, second-order smoothness), refining the IP-Basic fill
 # (--scaffold ipbasic); all 400 training samples, 12 epochs, lr 2e-4 halved every 4 epochs, photometric
-# weight 10 (the paper's 0.1 leaves the region above the LiDAR to the smoothness term: README, "The
-# photometric weight"); validation on 40 val_selection_cropped frames; --final-eval scores best.pth beside
+# weight 10 (at the paper's 0.1 the depth above the LiDAR hardly moves: README, "The photometric
+# weight"); validation on 40 val_selection_cropped frames; --final-eval scores best.pth beside
 # nearest fill and IP-Basic (semi-dense GT, dense GT over the frame, top region). Then the convergence
 # rule (scripts/convergence.py: the last quarter of the epochs within 3 % of each other).
 set -euo pipefail
