@@ -75,6 +75,15 @@ def rows_for(region: str, runs: dict, baselines: dict, with_paper: bool) -> list
     return rows
 
 
+def photo_weight(key: str) -> str:
+    """The --w-photo of METHODS row ``key``: its own option, else main.py's default."""
+    extra = next(extra for k, *_, extra in METHODS if k == key)
+    if "--w-photo" in extra:
+        return extra[extra.index("--w-photo") + 1]
+    import options
+    return f"{options.build_parser().get_default('w_photo'):g}"
+
+
 def findings(runs: dict, baselines: dict) -> list[str]:
     """Statements computed from the numbers (never assumed)."""
     titles = {key: title for key, _, title, _, _ in METHODS}
@@ -96,7 +105,8 @@ def findings(runs: dict, baselines: dict) -> list[str]:
             ratio = rmse["sparse+photo"] / rmse["dense"]
             line += (f"; self-supervised / supervised = {ratio:.2f} (on (a) {ratio_a:.2f}): "
                      f"the gap {'shrinks' if ratio < ratio_a else 'does not shrink'} away from the semi-dense GT")
-        for key, weight in (("sparse+photo+scaffold", "0.1"), ("sparse+photo+scaffold+w10", "10")):
+        for key in ("sparse+photo+scaffold", "sparse+photo+scaffold+w10"):
+            weight = photo_weight(key)
             gain = rmse[key] / rmse["sparse+scaffold"] - 1
             line += (f"; the photometric term (w_photo {weight}) with the scaffold: sparse+photo vs sparse "
                      f"{100 * gain:+.1f} % RMSE ({'earns its place' if gain < 0 else 'does not help'})")

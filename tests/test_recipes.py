@@ -9,7 +9,8 @@ import pytest
 
 import options
 
-SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "scripts").glob("train_*.sh"))
+SCRIPTS_DIR = Path(__file__).resolve().parents[1] / "scripts"
+SCRIPTS = sorted(SCRIPTS_DIR.glob("train_*.sh"))
 
 
 def main_commands(text: str) -> list[list[str]]:
@@ -41,7 +42,7 @@ def test_every_main_command_of_a_recipe_parses(script):
 
 
 def test_the_self_supervised_recipe_is_the_measured_one():
-    (argv,) = main_commands((SCRIPTS[0].parent / "train_synthetic_selfsup.sh").read_text())
+    (argv,) = main_commands((SCRIPTS_DIR / "train_synthetic_selfsup.sh").read_text())
     args = options.parse_args(argv)
     assert (args.train_mode, args.scaffold, args.w_photo, args.lr, args.lr_step, args.epochs) == \
         ("sparse+photo", "ipbasic", 10.0, 2e-4, 4, 12)
