@@ -234,6 +234,10 @@ def _add_training_options(group) -> None:
                        help="step schedule: paper = halve every 5 epochs, reference = /10 every 5")
     group.add_argument("--lr-step", type=int, default=None, help="epochs between decays (overrides --lr-decay)")
     group.add_argument("--lr-gamma", type=float, default=None, help="decay factor (overrides --lr-decay)")
+    group.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
+                       help="validate, save and ship an exponential moving average of the weights with this "
+                            "decay per step (e.g. 0.99; 0 = off, the paper): steadier epochs in self-supervised "
+                            "runs; --resume keeps training the raw weights")
     group.add_argument("--resume", type=Path, default=None,
                        help="continue from a checkpoint, in its run folder and with its options (options given "
                             "again override them); a mid-epoch checkpoint (Ctrl-C, --save-every-steps) "
@@ -516,6 +520,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
     for name, value in non_negative.items():
         if value < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+    if not 0.0 <= args.ema_decay < 1.0:
+        raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):

@@ -37,6 +37,7 @@ from torch.utils.data import default_collate
 import helper
 import options
 import visualize
+from averaging import WeightAverage
 from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
 from metrics import MetricAccumulator, is_better
 from model import DepthCompletionNet, count_parameters
@@ -171,6 +172,7 @@ class Trainer:
                                       self.data_folder) if ctx.is_main else None)
         self.net = self._build_network(resume_state)
         self.model = self._wrap_network(self.net)
+        self.average = WeightAverage(self.net, args.ema_decay) if args.ema_decay else None  # --ema-decay
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=args.lr_step, gamma=args.lr_gamma)
         self.criterion = build_criterion(args)
@@ -246,7 +248,12 @@ class Trainer:
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         """Network, optimiser, scheduler, scaler, RNG and position from a checkpoint."""
-        self.net.load_state_dict(state["model"])
+        self.net.load_state_dict(state.get("train_model", state["model"]))  # "model" is the average with EMA
+        if self.average is not None:
+            if "train_model" in state:
+                self.average.load(state["model"], state.get("ema"))
+            else:  # the run trained without --ema-decay so far: the average starts at its weights
+                self.average = WeightAverage(self.net, self.average.decay)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         if self.scaler is not None and state.get("scaler"):
@@ -525,6 +532,8 @@ class Trainer:
             raise NonFiniteWeightsError(
                 f"the weights became non-finite in the step at epoch {self.epoch}, step {self.global_step} (a "
                 "corrupt optimiser state or a diverging run): stopped without saving; last.pth is as it was")
+        if self.average is not None:
+            self.average.update(self.net)
         return True
 
     def log_step(self, bar, batch: Mapping[str, Any], pred: torch.Tensor, parts: Mapping[str, float],
@@ -605,7 +614,7 @@ class Trainer:
         """Metrics on the validation set (rank 0), the comparison image, TensorBoard. Returns the val.csv row."""
         t_start = time.perf_counter()
         self.net.eval()
-        results = evaluate_loader(self.net, ReadErrors(self.val_loader, "validation sample"), self.device,
+        results = evaluate_loader(self.eval_net, ReadErrors(self.val_loader, "validation sample"), self.device,
                                   amp_dtype=self.amp_dtype, channels_last=self.args.channels_last,
                                   progress=not self.args.no_progress)
         row = {"epoch": self.epoch, "step": self.global_step, "gt_kind": self.val_set.gt_kind,
@@ -625,7 +634,7 @@ class Trainer:
         if n_vis == 0:
             return
         batch = default_collate([self.val_set[i] for i in range(n_vis)])
-        pred = predict_batch(self.net, batch, self.device, self.amp_dtype, self.args.channels_last).cpu()
+        pred = predict_batch(self.eval_net, batch, self.device, self.amp_dtype, self.args.channels_last).cpu()
         gt = batch.get("gt_dense", batch.get("gt"))
         if self.vis_max_depth is None:  # fixed for the whole run, from the data
             self.vis_max_depth = scale_max_depth(gt if gt is not None else batch["d"])
@@ -639,10 +648,18 @@ class Trainer:
         self.writer.image("val/comparison", grid, self.epoch)
 
     # ------------------------------------------------------------------ checkpoints
+    @property
+    def eval_net(self) -> torch.nn.Module:
+        """The network that is validated and saved as "model": the weight average with --ema-decay."""
+        return self.net if self.average is None else self.average.net
+
     def checkpoint_state(self, metrics: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """Everything needed to resume at the current position; tensors and plain data only."""
+        """Everything needed to resume at the current position; tensors and plain data only.
+        With --ema-decay, "model" holds the averaged weights and "train_model" the trained ones."""
+        averaged = {} if self.average is None else {"train_model": self.net.state_dict(),
+                                                    "ema": self.average.state_dict()}
         return {
-            "model": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "model": self.eval_net.state_dict(), **averaged, "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
             "next_epoch": self.epoch, "next_batch": self.batch_in_epoch, "step": self.global_step,
