@@ -170,6 +170,10 @@ def _add_data_options(group) -> None:
                        help="bottom-centred crop of train and val samples, pixels (default: 352 x 1216, or the "
                             "largest multiples of 32 of smaller images; 0 0 = that default even where --evaluate "
                             "would take the checkpoint's training crop)")
+    group.add_argument("--train-crop", type=int, nargs=2, default=None, metavar=("H", "W"),
+                       help="train on random H x W windows of the --crop crop (a new position per sample and "
+                            "epoch; validation and evaluation keep --crop): cheaper steps at the data's own "
+                            "pixel spacing, e.g. 128 512 on KITTI-size frames")
     group.add_argument("-w", "--workers", type=int, default=None,
                        help="data loading worker processes (default: min(4, CPU count))")
 
@@ -529,6 +533,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
                          "(counts >= 1)")
     if args.crop is not None and min(args.crop) < 1 and list(args.crop) != [0, 0]:
         raise ValueError(f"--crop sizes must be >= 1 (or 0 0 for the default crop), got {args.crop}")
+    if args.train_crop is not None and min(args.train_crop) < 1:
+        raise ValueError(f"--train-crop sizes must be >= 1, got {args.train_crop}")
     if args.split is not None and min(args.split) < 1:
         raise ValueError(f"--split channels must be >= 1, got {args.split}")
     if args.photo_scales is not None and min(args.photo_scales) < 1:

@@ -121,7 +121,8 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path,
                   max_samples=args.max_train_samples if train else args.max_val_samples,
                   sparsify=args.sparsify,
                   crop_hw=tuple(args.crop) if args.crop and min(args.crop) > 0 and split != "test_completion"
-                  else None)
+                  else None,
+                  train_crop_hw=tuple(args.train_crop) if train and args.train_crop else None)
     if args.cameras:
         values["cameras"] = tuple(args.cameras)
     if args.data_layout == "kitti":

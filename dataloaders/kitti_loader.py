@@ -56,6 +56,9 @@ class LoaderConfig:
         raw_root: KITTI raw tree (RGB + calib); None = ``ROOT/kitti_raw``.
         crop_hw: (H, W) crop in pixels; None = 352 x 1216 when the image is that big, else the
             largest multiple of 32 per dimension. Bottom crop, centred horizontally.
+        train_crop_hw: None, or (h, w): training samples (train split only) are then cut to a random
+            h x w window inside the ``crop_hw`` crop (uniform position, drawn per sample and epoch):
+            smaller, cheaper steps at the data's own pixel spacing; validation keeps ``crop_hw``.
         hflip: random horizontal flip (train split only).
         jitter: colour-jitter strength j (train split only): brightness, contrast and saturation
             factors each uniform in [1 - j, 1 + j]; the same jitter for rgb and rgb_near.
@@ -94,6 +97,7 @@ class LoaderConfig:
     modality: str = "rgbd"
     raw_root: str | None = None
     crop_hw: tuple[int, int] | None = None
+    train_crop_hw: tuple[int, int] | None = None
     hflip: bool = True
     jitter: float = 0.1
     with_near: bool = False
@@ -116,6 +120,10 @@ class LoaderConfig:
             self.crop_hw = tuple(int(v) for v in self.crop_hw)
             if len(self.crop_hw) != 2 or min(self.crop_hw) <= 0:
                 raise ValueError(f"LoaderConfig.crop_hw must be None or (H, W) > 0, got {self.crop_hw}")
+        if self.train_crop_hw is not None:
+            self.train_crop_hw = tuple(int(v) for v in self.train_crop_hw)
+            if len(self.train_crop_hw) != 2 or min(self.train_crop_hw) <= 0:
+                raise ValueError(f"LoaderConfig.train_crop_hw must be None or (h, w) > 0, got {self.train_crop_hw}")
         if isinstance(self.cameras, str):
             self.cameras = (self.cameras,)
         self.cameras = tuple(self.cameras)
@@ -509,6 +517,9 @@ class FrameDataset(Dataset):
 
         top, left, crop_hw = self._crop_box(arrays["rgb"].shape[:2])
         arrays, K = T.crop_sample(arrays, K, top, left, crop_hw)
+        if self.is_train and self.config.train_crop_hw is not None:
+            top, left = T.random_crop_box(crop_hw, self.config.train_crop_hw, rng)
+            arrays, K = T.crop_sample(arrays, K, top, left, self.config.train_crop_hw)
         poses = [near.pose for near in nears]
         if self.is_train:
             arrays, K, poses = self._augment(arrays, K, poses, rng)

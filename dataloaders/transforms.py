@@ -54,6 +54,13 @@ def bottom_crop_box(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tupl
     return image_hw[0] - crop_hw[0], (image_hw[1] - crop_hw[1]) // 2
 
 
+def random_crop_box(image_hw: tuple[int, int], crop_hw: tuple[int, int],
+                    rng: np.random.Generator) -> tuple[int, int]:
+    """Top-left corner ``(top, left)`` (pixels) of a crop at a uniformly random position."""
+    _check_crop_fits(image_hw, crop_hw)
+    return (int(rng.integers(0, image_hw[0] - crop_hw[0] + 1)), int(rng.integers(0, image_hw[1] - crop_hw[1] + 1)))
+
+
 def centre_crop_box(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int, int]:
     """Top-left corner ``(top, left)`` (pixels) of a crop centred in both directions."""
     _check_crop_fits(image_hw, crop_hw)

@@ -51,10 +51,11 @@ def test_decay_outside_the_range_is_refused(capsys):
 
 def test_training_saves_the_average_and_resume_continues_the_raw_weights(tiny_root, tmp_path):
     results = tmp_path / "results"
-    common = ("-m", "sparse", "-i", "d", "-b", "2", "--max-train-samples", "4", "--max-val-samples", "2",
+    common = ("-m", "sparse", "-i", "d", "-b", "2", "--train-crop", "32", "64", "--max-train-samples", "4", "--max-val-samples", "2",
               "--lr", "1e-3", "--no-tensorboard", "--run-name", "ema")
     assert main.main(tiny_args(tiny_root, results, *common, "--epochs", "1", "--ema-decay", "0.9")) == 0
     state = load_checkpoint(results / "ema" / "last.pth")
+    assert state["args"]["train_crop"] == [32, 64]  # (--train-crop rides along: tests/test_kitti_loader.py)
     assert state["ema"] == {"decay": 0.9, "n_updates": 2}
     model, trained = state["model"], state["train_model"]
     weights = [k for k in model if "running" not in k and "num_batches" not in k]

@@ -290,6 +290,27 @@ def test_explicit_crop_is_bottom_and_centred(mini):
         KittiDepth(mini, "val", plain(crop_hw=(64, 64)))[0]
 
 
+def test_train_crop_is_a_random_window_of_the_crop_in_training_only(mini):
+    config = plain(crop_hw=(24, 48), train_crop_hw=(16, 32))
+    ds = KittiDepth(mini, "train", config)
+    corners = set()
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        for index in range(len(ds)):
+            sample = ds[index]
+            drive, camera, _ = parse_name(sample["name"])
+            assert sample["rgb"].shape == (3, 16, 32) and sample["d"].shape == (1, 16, 32)
+            left = int(sample["rgb"][2, 0, 0]) // 3  # the miniature's blue channel encodes the column
+            top = int(round(full_K(drive, camera)[1, 2] - float(sample["K"][1, 2])))
+            assert HW[0] - 24 <= top <= HW[0] - 16 and (HW[1] - 48) // 2 <= left <= (HW[1] - 48) // 2 + 16
+            assert float(sample["K"][0, 2]) == pytest.approx(full_K(drive, camera)[0, 2] - left, abs=1e-4)
+            corners.add((top, left))
+    assert len(corners) > 3  # the windows move
+    ds.set_epoch(0)
+    assert torch.equal(ds[0]["d"], KittiDepth(mini, "train", config)[0]["d"])  # reproducible
+    assert KittiDepth(mini, "val", config)[0]["rgb"].shape == (3, 24, 48)  # validation keeps the crop
+
+
 def test_max_samples_is_an_evenly_spaced_subset(mini):
     all_names = [s.name for s in KittiDepth(mini, "train", plain()).samples]
     names = [s.name for s in KittiDepth(mini, "train", plain(max_samples=5)).samples]
