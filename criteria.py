@@ -80,6 +80,31 @@ class MaskedL1Loss(nn.Module):
         return _masked_mean((pred - target).abs(), (target > 0).detach())
 
 
+class MaskedBerHuLoss(nn.Module):
+    """Mean of the reverse Huber (berHu, Laina et al. 2016) of ``pred - target`` over the pixels where
+    ``target > 0``: ``|x|`` for ``|x| <= c``, ``(x^2 + c^2) / (2 c)`` beyond (metres; continuous at ``c``).
+
+    L1 where the depth is nearly right (the many pixels a fill already gets, which set the MAE), L2
+    for the errors beyond ``c`` (the few boundary pixels off by metres, which set the RMSE). ``c`` is
+    fixed in metres here (Laina et al. use a fifth of the batch's largest error, which with a fill's
+    occasional 50 m outliers would make almost everything L1).
+    """
+
+    def __init__(self, threshold_m: float = 1.0):
+        super().__init__()
+        if not threshold_m > 0:
+            raise ValueError(f"berHu threshold must be > 0 metres, got {threshold_m}")
+        self.threshold_m = float(threshold_m)
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """pred, target: ``N x 1 x H x W`` metres. Returns a scalar."""
+        _check_same_shape(pred, target)
+        c = self.threshold_m
+        error = (pred - target).abs()
+        berhu = torch.where(error <= c, error, (error ** 2 + c * c) / (2 * c))
+        return _masked_mean(berhu, (target > 0).detach())
+
+
 def _check_depth_map(name: str, depth: torch.Tensor, min_size: int) -> None:
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"{name} must be N x 1 x H x W, got {tuple(depth.shape)}")
@@ -377,7 +402,7 @@ class DepthCompletionLoss(nn.Module):
         super().__init__()
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; valid modes: {', '.join(TRAIN_MODES)}")
-        criteria = {"l2": MaskedMSELoss, "l1": MaskedL1Loss}
+        criteria = {"l2": MaskedMSELoss, "l1": MaskedL1Loss, "berhu": MaskedBerHuLoss}
         if criterion not in criteria:
             raise ValueError(f"unknown criterion {criterion!r}; valid: {', '.join(criteria)}")
         if smooth not in SMOOTHNESS_KINDS:

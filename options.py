@@ -258,8 +258,9 @@ def _add_training_options(group) -> None:
 
 
 def _add_loss_options(group) -> None:
-    group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2"),
-                       help="depth loss (dense / sparse modes)")
+    group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2", "berhu"),
+                       help="depth loss (dense / sparse modes): l2 (the paper), l1, or berhu (L1 below 1 m of "
+                            "error, L2 beyond: MAE and RMSE both count)")
     group.add_argument("--w-photo", type=float, default=0.1,
                        help="photometric loss weight (beta1; the paper's 0.1; with --scaffold the quick start "
                             "uses 10: README, 'The photometric weight')")

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from criteria import (TRAIN_MODES, DepthCompletionLoss, EdgeAwareSmoothnessLoss, MaskedL1Loss, MaskedMSELoss,
+from criteria import (TRAIN_MODES, DepthCompletionLoss, EdgeAwareSmoothnessLoss, MaskedBerHuLoss, MaskedL1Loss,
+                      MaskedMSELoss,
                       PhotometricLoss, SmoothnessLoss, photometric_error, remove_sparse_outliers)
 
 DT = torch.float64
@@ -58,9 +59,22 @@ def test_masked_losses_hand_computed():
     target = torch.tensor([0.0, 1.0, 5.0, 4.0]).reshape(1, 1, 2, 2)  # differences 1, -2, 0 where valid
     assert MaskedMSELoss()(pred, target).item() == pytest.approx(5 / 3)
     assert MaskedL1Loss()(pred, target).item() == pytest.approx(1.0)
+    # berHu, c = 1 m: |1| -> 1 (the L1 side at the threshold), |-2| -> (4 + 1) / 2, 0 -> 0
+    assert MaskedBerHuLoss()(pred, target).item() == pytest.approx((1 + 2.5 + 0) / 3)
+    assert MaskedBerHuLoss(threshold_m=4.0)(pred, target).item() == pytest.approx(1.0)  # all L1
 
 
-@pytest.mark.parametrize("criterion", [MaskedMSELoss(), MaskedL1Loss()])
+def test_berhu_is_l1_below_and_quadratic_beyond_the_threshold():
+    target = torch.full((1, 1, 1, 4), 10.0)
+    pred = (target + torch.tensor([0.25, -0.5, 2.0, -6.0]).reshape(1, 1, 1, 4)).requires_grad_()
+    MaskedBerHuLoss(threshold_m=0.5)(pred, target).backward()
+    # gradient x 4 pixels: sign(x) inside, x / c outside
+    assert (pred.grad.reshape(-1) * 4).tolist() == pytest.approx([1.0, -1.0, 4.0, -12.0])
+    with pytest.raises(ValueError, match="threshold"):
+        MaskedBerHuLoss(threshold_m=0.0)
+
+
+@pytest.mark.parametrize("criterion", [MaskedMSELoss(), MaskedL1Loss(), MaskedBerHuLoss()])
 def test_masked_losses_empty_mask_give_zero_with_finite_gradient(criterion):
     pred = torch.rand(2, 1, 3, 4, requires_grad=True)
     loss = criterion(pred, torch.zeros(2, 1, 3, 4))
@@ -277,7 +291,8 @@ def test_unknown_mode_and_options_raise():
         DepthCompletionLoss("photo", smooth="third")
 
 
-@pytest.mark.parametrize("criterion,reference", [("l2", MaskedMSELoss()), ("l1", MaskedL1Loss())])
+@pytest.mark.parametrize("criterion,reference", [("l2", MaskedMSELoss()), ("l1", MaskedL1Loss()),
+                                                 ("berhu", MaskedBerHuLoss())])
 def test_depth_only_modes_use_their_target(criterion, reference):
     batch = full_batch()
     pred = depth_map(PLANE_Z, requires_grad=True)
