@@ -1,4 +1,5 @@
-"""The recorded recipes (scripts/train_*.sh): every main.py command in them is one main.py accepts."""
+"""The recorded recipes and studies (scripts/train_*.sh, study_kitti_scale_berhu.sh): every main.py command in
+them is one main.py accepts."""
 from __future__ import annotations
 
 import re
@@ -10,7 +11,8 @@ import pytest
 import options
 
 SCRIPTS_DIR = Path(__file__).resolve().parents[1] / "scripts"
-SCRIPTS = sorted(SCRIPTS_DIR.glob("train_*.sh"))
+# study_training_aids.sh builds its commands from a bash array: not parsed here
+SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), SCRIPTS_DIR / "study_kitti_scale_berhu.sh"])
 
 
 def main_commands(text: str) -> list[list[str]]:
@@ -30,7 +32,7 @@ def main_commands(text: str) -> list[list[str]]:
 def test_the_recipes_are_found():
     names = {path.name for path in SCRIPTS}
     assert {"train_synthetic_scaffold.sh", "train_synthetic_selfsup.sh", "train_real_checkpoint.sh",
-            "train_kitti_scale_checkpoint.sh"} <= names
+            "train_kitti_scale_checkpoint.sh", "study_kitti_scale_berhu.sh"} <= names
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda path: path.name)
