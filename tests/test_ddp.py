@@ -109,7 +109,8 @@ def test_shutdown_ends_the_gloo_threads(tmp_path):
 def test_ddp_two_gloo_processes_stay_in_sync(tiny_root, tmp_path):
     results = tmp_path / "results"
     argv = tiny_args(tiny_root, results, "-m", "sparse", "-i", "d", "--width", "8", "-b", "2", "--epochs", "1",
-                     "--lr", "1e-3", "--max-val-samples", "1", "--no-tensorboard", "--run-name", "ddp")
+                     "--lr", "1e-3", "--max-val-samples", "1", "--no-tensorboard", "--run-name", "ddp",
+                     "--ema-decay", "0.9")
     mp.spawn(_ddp_worker, args=(_free_port(), argv, str(tmp_path)), nprocs=WORLD_SIZE, join=True)
     result = torch.load(tmp_path / "result.pt", weights_only=True)
     assert result["exit_code"] == 0
@@ -120,6 +121,7 @@ def test_ddp_two_gloo_processes_stay_in_sync(tiny_root, tmp_path):
     assert [p.name for p in results.iterdir()] == ["ddp"]  # I/O on rank 0 only
     state = torch.load(results / "ddp" / "last.pth", weights_only=True)
     assert state["world_size"] == WORLD_SIZE and state["next_epoch"] == 1
+    assert state["ema"]["n_updates"] == 1 and set(state["train_model"]) == set(state["model"])  # --ema-decay
     for rank in range(WORLD_SIZE):  # the group ended in release_process_group, with the trainer still alive
         assert torch.load(tmp_path / f"released_{rank}.pt", weights_only=True)["gloo_threads"] == []
 
