@@ -147,13 +147,23 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path,
                          f"has {', '.join(LAYOUT_SPLITS[args.data_layout])}")
     config = loader_config(args, split, modality, data_folder, with_near)
     try:
-        return build_layout_dataset(args.data_layout, data_folder, split, config)
+        dataset = build_layout_dataset(args.data_layout, data_folder, split, config)
     except (FileNotFoundError, PermissionError) as exc:
         message = str(exc)
         for setting, flag in CONFIG_FLAGS.items():  # the loaders name their settings; the user knows the flags
             message = message.replace(setting, flag)
         hint = "" if "--drives" in message else LAYOUT_HINTS[args.data_layout]  # a drive list is not a layout
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {message}{hint}") from None
+    if config.train_crop_hw is not None and len(dataset):
+        check_train_crop(config.train_crop_hw, dataset.input_depth(0).shape)
+    return dataset
+
+
+def check_train_crop(train_crop_hw: tuple[int, int], crop_hw: tuple[int, ...]) -> None:
+    """--train-crop must fit in the --crop crop of the training samples (InputError before training)."""
+    if train_crop_hw[0] > crop_hw[0] or train_crop_hw[1] > crop_hw[1]:
+        raise InputError(f"--train-crop {train_crop_hw[0]} {train_crop_hw[1]} does not fit in the training "
+                         f"samples' crop of {crop_hw[0]} x {crop_hw[1]} pixels (--crop, or the default crop)")
 
 
 CONFIG_FLAGS = {"LoaderConfig.raw_root": "--raw-folder", "SequenceConfig.drives": "--drives",

@@ -135,6 +135,14 @@ def test_drop_input_points_hides_points_from_the_input_only(capsys):
     assert "--drop-input-points" in capsys.readouterr().err
 
 
+def test_train_crop_larger_than_the_crop_is_refused_before_training(tiny_root, tmp_path, capsys):
+    assert main.main(tiny_args(tiny_root, tmp_path / "results", "-m", "sparse", "-i", "d",
+                               "--train-crop", "32", "256")) == 2
+    err = capsys.readouterr().err
+    assert "--train-crop 32 256 does not fit" in err and "Traceback" not in err
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
+
+
 def test_split_sets_the_conv1_branches():
     kwargs = wiring.model_kwargs(options.parse_args(["-i", "rgbd", "--split", "32", "32"]))
     assert kwargs["width"] == 64 and kwargs["depth_fraction"] == 0.5
