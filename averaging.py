@@ -41,9 +41,8 @@ class WeightAverage:
         """Fold the weights of ``net`` (just stepped) into the average."""
         self.n_updates += 1
         decay = self.decay_at(self.n_updates)
-        averaged = list(self.net.parameters())
-        current = [param.detach() for param in net.parameters()]
-        torch._foreach_lerp_(averaged, current, 1.0 - decay)
+        for mine, theirs in zip(self.net.parameters(), net.parameters()):
+            mine.lerp_(theirs.detach(), 1.0 - decay)
         for mine, theirs in zip(self.net.buffers(), net.buffers()):
             mine.copy_(theirs)
 
