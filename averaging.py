@@ -9,7 +9,8 @@ the network the optimiser knows.
 
 Update after optimiser step t (1-based): ``avg = d_t * avg + (1 - d_t) * weights`` with
 ``d_t = min(decay, (1 + t) / (10 + t))`` (the warm-up keeps the first steps from being dominated by the
-initial weights). Buffers (BatchNorm running statistics, step counts) are copied, not averaged.
+initial weights; it stays below 0.99 until t = 890, so short runs average about their last t / 9 steps
+whatever ``decay`` is). Buffers (BatchNorm running statistics, step counts) are copied, not averaged.
 """
 
 from __future__ import annotations
