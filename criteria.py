@@ -105,6 +105,20 @@ class MaskedBerHuLoss(nn.Module):
         return _masked_mean(berhu, (target > 0).detach())
 
 
+PHOTO_REGIONS = ("all", "above_lidar")
+
+
+def rows_above_lidar(d: torch.Tensor) -> torch.Tensor:
+    """``N x 1 x H x W`` bool: the rows above each sample's first row with a LiDAR point (``d > 0``, metres);
+    every row for a sample without points. The band the LiDAR does not see, where only the photometric
+    term can say anything about the depth."""
+    has_point = (d > 0).any(dim=3, keepdim=True)  # N x 1 x H x 1
+    height = d.shape[2]
+    rows = torch.arange(height, device=d.device).view(1, 1, height, 1)
+    first = torch.where(has_point, rows, torch.full_like(rows, height)).amin(dim=2, keepdim=True)  # N x 1 x 1 x 1
+    return (rows < first).expand_as(d)
+
+
 def _check_depth_map(name: str, depth: torch.Tensor, min_size: int) -> None:
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"{name} must be N x 1 x H x W, got {tuple(depth.shape)}")
@@ -398,7 +412,7 @@ class DepthCompletionLoss(nn.Module):
                  photo_scales: Sequence[int] = (2, 4, 8, 16, 32), *, photo_ssim: bool = False,
                  photo_min_reproj: bool = False, photo_automask: bool = False, smooth: str = "second",
                  sparse_outlier_removal: bool = False, outlier_kernel: int = 7, outlier_threshold: float = 1.5,
-                 photo_mask_threshold: float = 0.5):
+                 photo_mask_threshold: float = 0.5, photo_region: str = "all"):
         super().__init__()
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; valid modes: {', '.join(TRAIN_MODES)}")
@@ -407,6 +421,8 @@ class DepthCompletionLoss(nn.Module):
             raise ValueError(f"unknown criterion {criterion!r}; valid: {', '.join(criteria)}")
         if smooth not in SMOOTHNESS_KINDS:
             raise ValueError(f"unknown smooth {smooth!r}; valid: {', '.join(SMOOTHNESS_KINDS)}")
+        if photo_region not in PHOTO_REGIONS:
+            raise ValueError(f"unknown photo_region {photo_region!r}; valid: {', '.join(PHOTO_REGIONS)}")
         if w_photo < 0 or w_smooth < 0:
             raise ValueError(f"loss weights must be >= 0, got w_photo={w_photo}, w_smooth={w_smooth}")
         self.train_mode = train_mode
@@ -414,6 +430,7 @@ class DepthCompletionLoss(nn.Module):
         self.depth_criterion = criteria[criterion]()
         self.photometric = PhotometricLoss(photo_scales, use_ssim=photo_ssim, min_reproj=photo_min_reproj,
                                            automask=photo_automask, mask_threshold=photo_mask_threshold)
+        self.photo_region = photo_region
         self.smooth_kind = smooth
         self.smoothness = SmoothnessLoss() if smooth == "second" else EdgeAwareSmoothnessLoss()
         self.sparse_outlier_removal = sparse_outlier_removal
@@ -443,6 +460,9 @@ class DepthCompletionLoss(nn.Module):
             poses.append(_require(batch, "pose2", mode + " with photo_min_reproj"))
             flags.append(batch.get("pose_valid2"))
         mask = None if target is None else (target <= 0)
+        if self.photo_region == "above_lidar":
+            above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above_lidar"))
+            mask = above if mask is None else mask & above
         return self.photometric(pred, _require(batch, "rgb", mode), nears, poses, _require(batch, "K", mode),
                                 mask=mask, pose_valid=flags)
 

@@ -287,6 +287,10 @@ def _add_loss_options(group) -> None:
     group.add_argument("--photo-min-reproj", action="store_true",
                        help="per-pixel minimum over nearby frames (monodepth2)")
     group.add_argument("--photo-automask", action="store_true", help="monodepth2 auto-masking")
+    group.add_argument("--photo-region", default="all", choices=("all", "above-lidar"),
+                       help="pixels the photometric term scores: all (the paper's: every pixel without a "
+                            "depth target) or above-lidar (only the rows above each sample's first LiDAR row, "
+                            "the band the LiDAR does not see; inside its view the sparse term alone decides)")
     group.add_argument("--smooth", default=None, choices=("second", "edge1"),
                        help="smoothness term: the paper's second derivative, or an edge-aware first "
                             "derivative of the inverse depth (default: the --loss-preset's; second for paper)")

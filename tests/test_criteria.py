@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from criteria import (TRAIN_MODES, DepthCompletionLoss, EdgeAwareSmoothnessLoss, MaskedBerHuLoss, MaskedL1Loss,
-                      MaskedMSELoss,
+                      MaskedMSELoss, rows_above_lidar,
                       PhotometricLoss, SmoothnessLoss, photometric_error, remove_sparse_outliers)
 
 DT = torch.float64
@@ -279,6 +279,34 @@ def full_batch(n_batch=1):
     batch["d"] = torch.where(lidar, 8.0, 0.0).to(DT)
     batch["gt"] = torch.where(dense, 11.0, 0.0).to(DT)
     return batch
+
+
+def test_rows_above_lidar_per_sample():
+    d = torch.zeros(3, 1, 6, 4)
+    d[0, 0, 2, 1] = 5.0  # first point in row 2
+    d[1, 0, 4, 3], d[1, 0, 5, 0] = 7.0, 3.0  # first in row 4
+    above = rows_above_lidar(d)  # sample 2 has no point: every row
+    assert above.shape == d.shape and above.dtype == torch.bool
+    assert above[0, 0, :, 0].tolist() == [True, True, False, False, False, False]
+    assert above[1, 0, :, 2].tolist() == [True] * 4 + [False] * 2
+    assert above[2].all() and (above == above[:, :, :, :1]).all()  # whole rows
+
+
+def test_photo_region_above_lidar_leaves_the_lidar_rows_to_the_sparse_term():
+    batch = full_batch()
+    batch["d"] = torch.zeros_like(batch["d"])
+    batch["d"][:, :, HEIGHT // 2:, ::7] = 8.0  # LiDAR from the middle row down
+    grads = {}
+    for region in ("all", "above_lidar"):
+        pred = depth_map(PLANE_Z * 1.2, requires_grad=True)
+        loss = DepthCompletionLoss("sparse+photo", w_smooth=0.0, photo_scales=(2,), photo_region=region)
+        loss._photometric(pred, batch, batch["d"]).backward()  # the photometric term alone
+        grads[region] = pred.grad[0, 0]
+    top, bottom = slice(0, HEIGHT // 2 - 2), slice(HEIGHT // 2 + 2, HEIGHT)
+    assert grads["all"][bottom].abs().sum() > 0 and grads["above_lidar"][bottom].abs().sum() == 0
+    assert grads["above_lidar"][top].abs().sum() > 0
+    with pytest.raises(ValueError, match="photo_region"):
+        DepthCompletionLoss("photo", photo_region="left")
 
 
 def test_unknown_mode_and_options_raise():
