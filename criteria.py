@@ -105,7 +105,7 @@ class MaskedBerHuLoss(nn.Module):
         return _masked_mean(berhu, (target > 0).detach())
 
 
-PHOTO_REGIONS = ("all", "above_lidar")
+PHOTO_REGIONS = ("all", "above-lidar")
 
 
 def rows_above_lidar(d: torch.Tensor) -> torch.Tensor:
@@ -460,8 +460,8 @@ class DepthCompletionLoss(nn.Module):
             poses.append(_require(batch, "pose2", mode + " with photo_min_reproj"))
             flags.append(batch.get("pose_valid2"))
         mask = None if target is None else (target <= 0)
-        if self.photo_region == "above_lidar":
-            above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above_lidar"))
+        if self.photo_region == "above-lidar":
+            above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above-lidar"))
             mask = above if mask is None else mask & above
         return self.photometric(pred, _require(batch, "rgb", mode), nears, poses, _require(batch, "K", mode),
                                 mask=mask, pose_valid=flags)

@@ -253,7 +253,7 @@ class Trainer:
             if "train_model" in state:
                 self.average.load(state["model"], state.get("ema"))
             else:  # the run trained without --ema-decay so far: the average starts at its weights
-                self.average = WeightAverage(self.net, self.average.decay)
+                self.average.load(self.net.state_dict(), None)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         if self.scaler is not None and state.get("scaler"):

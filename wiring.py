@@ -232,7 +232,7 @@ def build_criterion(args: Namespace):
                                w_smooth=args.w_smooth, photo_ssim=args.photo_ssim,
                                photo_min_reproj=args.photo_min_reproj, photo_automask=args.photo_automask,
                                smooth=args.smooth, sparse_outlier_removal=args.sparse_outlier_removal,
-                               photo_region=args.photo_region.replace("-", "_"), **extra)
+                               photo_region=args.photo_region, **extra)
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device, channels_last: bool = False,

@@ -516,10 +516,10 @@ class FrameDataset(Dataset):
             arrays[keys[0]] = near.rgb
 
         top, left, crop_hw = self._crop_box(arrays["rgb"].shape[:2])
+        if self.is_train and self.config.train_crop_hw is not None:  # a window of that crop, cut in one go
+            window_top, window_left = T.random_crop_box(crop_hw, self.config.train_crop_hw, rng)
+            top, left, crop_hw = top + window_top, left + window_left, self.config.train_crop_hw
         arrays, K = T.crop_sample(arrays, K, top, left, crop_hw)
-        if self.is_train and self.config.train_crop_hw is not None:
-            top, left = T.random_crop_box(crop_hw, self.config.train_crop_hw, rng)
-            arrays, K = T.crop_sample(arrays, K, top, left, self.config.train_crop_hw)
         poses = [near.pose for near in nears]
         if self.is_train:
             arrays, K, poses = self._augment(arrays, K, poses, rng)

@@ -297,14 +297,14 @@ def test_photo_region_above_lidar_leaves_the_lidar_rows_to_the_sparse_term():
     batch["d"] = torch.zeros_like(batch["d"])
     batch["d"][:, :, HEIGHT // 2:, ::7] = 8.0  # LiDAR from the middle row down
     grads = {}
-    for region in ("all", "above_lidar"):
+    for region in ("all", "above-lidar"):
         pred = depth_map(PLANE_Z * 1.2, requires_grad=True)
         loss = DepthCompletionLoss("sparse+photo", w_smooth=0.0, photo_scales=(2,), photo_region=region)
         loss._photometric(pred, batch, batch["d"]).backward()  # the photometric term alone
         grads[region] = pred.grad[0, 0]
     top, bottom = slice(0, HEIGHT // 2 - 2), slice(HEIGHT // 2 + 2, HEIGHT)
-    assert grads["all"][bottom].abs().sum() > 0 and grads["above_lidar"][bottom].abs().sum() == 0
-    assert grads["above_lidar"][top].abs().sum() > 0
+    assert grads["all"][bottom].abs().sum() > 0 and grads["above-lidar"][bottom].abs().sum() == 0
+    assert grads["above-lidar"][top].abs().sum() > 0
     with pytest.raises(ValueError, match="photo_region"):
         DepthCompletionLoss("photo", photo_region="left")
 
