@@ -13,7 +13,10 @@ the top LiDAR row down; ``above``: the rows above it, where only the photometric
 network): the mean L1 photometric error (0..255) of each, on the pixels where the warp of every
 depth is valid; how often each scale is the best; and the parallax (pixels the translation moves a
 pixel at its fill depth beyond where it would be at infinity: only that part of the motion carries
-depth). ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
+depth). A second table scales the LiDAR depths themselves by 0.90 .. 1.12 and gives, per LiDAR
+depth band, the scale the photometric error prefers at the LiDAR's own pixels: x1 means the two
+agree; anything else is a bias a photometric term teaches inside the LiDAR's view (poses, calibration,
+sensor timing). ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
 prediction, which scores a model where no GT exists (above the LiDAR of a real drive); use
 ``--split val`` (frames it did not train on).
 
@@ -35,6 +38,8 @@ sys.path.insert(0, str(REPO))
 
 SCALES = (0.5, 0.8, 1.0, 1.25, 2.0, 4.0)
 REGIONS = ("lidar", "above")
+FINE_SCALES = tuple(round(0.90 + 0.02 * i, 2) for i in range(12))  # 0.90 .. 1.12
+DEPTH_BANDS_M = ((0.0, 10.0), (10.0, 20.0), (20.0, float("inf")))
 
 
 def region_rows(sparse: np.ndarray) -> dict[str, slice]:
@@ -90,6 +95,76 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES,
         stats["n_pixels"] = int(mask.sum())
         out[region] = stats
     return out
+
+
+def band_name(band: tuple[float, float]) -> str:
+    low, high = band
+    return f"< {high:g} m" if low == 0 else (f">= {low:g} m" if high == float("inf") else f"{low:g}-{high:g} m")
+
+
+def lidar_scale_curves(sample: dict, scales: tuple[float, ...] = FINE_SCALES,
+                       bands: tuple[tuple[float, float], ...] = DEPTH_BANDS_M) -> dict[str, tuple[np.ndarray, int]]:
+    """Photometric error at the LiDAR's own pixels when every LiDAR depth is multiplied by a scale.
+
+    Finer than the fill's scales: it asks whether the photometric optimum and the LiDAR agree to a per
+    cent, which decides whether a photometric term can pull a network away from the LiDAR inside its
+    view. Only the LiDAR pixels are warped (no fill between them), and only pixels whose warp is valid
+    at every scale count.
+
+    Args:
+        sample: as ``sample_errors``.
+    Returns:
+        {band name: (len(scales) float64 sums of the per-pixel L1 error (0..255), n_points)} per LiDAR
+        depth band (metres); a band without points is left out.
+    """
+    import torch
+
+    from inverse_warp import inverse_warp
+    sparse = sample["d"][None].float()
+    rgb, near = sample["rgb"][None].float(), sample["rgb_near"][None].float()
+    pose, K = sample["pose"][None].float(), sample["K"][None].float()
+    errors, valid = [], sparse > 0
+    for scale in scales:
+        warped, ok = inverse_warp(near, sparse * scale, pose, K)
+        errors.append((warped - rgb).abs().mean(dim=1, keepdim=True))
+        valid &= ok
+    errors = torch.cat(errors, dim=1)[0].double()  # S x H x W
+    depth, valid = sparse[0, 0], valid[0, 0]
+    out = {}
+    for band in bands:
+        in_band = valid & (depth >= band[0]) & (depth < band[1])
+        if bool(in_band.any()):
+            out[band_name(band)] = (errors[:, in_band].sum(dim=1).numpy(), int(in_band.sum()))
+    return out
+
+
+def parabola_minimum(scales: tuple[float, ...], curve: np.ndarray) -> float:
+    """The scale minimising ``curve`` (evenly spaced ``scales``), refined by a parabola through the
+    lowest sample and its neighbours; an end sample is returned as is (the minimum may lie beyond)."""
+    j = int(np.argmin(curve))
+    if j == 0 or j == len(curve) - 1:
+        return float(scales[j])
+    a, b, c = curve[j - 1], curve[j], curve[j + 1]
+    step = scales[j + 1] - scales[j]
+    denominator = a - 2 * b + c
+    return float(scales[j] + (0.5 * (a - c) / denominator * step if denominator > 0 else 0.0))
+
+
+def summarise_lidar_scales(per_sample: list[dict], scales: tuple[float, ...] = FINE_SCALES) -> str:
+    """Table of the pooled photometric optimum at the LiDAR's pixels per depth band."""
+    ones = scales.index(1.0)
+    lines = ["| LiDAR depth | points | optimum scale | error at x1 | error at the optimum's sample |",
+             "| --- | --- | --- | --- | --- |"]
+    for band in DEPTH_BANDS_M:
+        name = band_name(band)
+        rows = [s[name] for s in per_sample if name in s]
+        if not rows:
+            continue
+        n_points = sum(n for _, n in rows)
+        curve = sum(total for total, _ in rows) / n_points
+        lines.append(f"| {name} | {n_points} | x{parabola_minimum(scales, curve):.3f} | {curve[ones]:.3f} | "
+                     f"{curve.min():.3f} |")
+    return "\n".join(lines)
 
 
 def summarise(per_sample: list[dict], scales: tuple[float, ...] = SCALES, models: tuple[str, ...] = ()) -> str:
@@ -154,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"photometric_signal.py: error: {exc}", file=sys.stderr)
         return 2
     indices = np.unique(np.linspace(0, len(dataset) - 1, min(args.samples, len(dataset))).round().astype(int))
-    per_sample, skipped = [], 0
+    per_sample, at_lidar, skipped = [], [], 0
     for index in indices:
         sample = dataset[int(index)]
         if not bool(sample["pose_valid"]) or bool(sample.get("pose_static", False)):
@@ -163,10 +238,14 @@ def main(argv: list[str] | None = None) -> int:
         batch = default_collate([sample])
         predictions = {name: predict_batch(net, batch, torch.device("cpu")) for name, net in models.items()}
         per_sample.append(sample_errors(sample, predictions=predictions))
+        at_lidar.append(lidar_scale_curves(sample))
     print(f"{len(per_sample)} pairs measured, {skipped} static or failed poses skipped "
           f"({len(dataset)} {args.split} samples); photometric L1 error, 0..255, lower = better")
     if per_sample:
         print(summarise(per_sample, models=tuple(models)))
+        print(f"\nAt the LiDAR's own pixels, every LiDAR depth x {FINE_SCALES[0]:g} .. {FINE_SCALES[-1]:g} "
+              "(optimum: parabola through the lowest three; x1 = the photometric term agrees with the LiDAR):")
+        print(summarise_lidar_scales(at_lidar))
     return 0
 
 

@@ -75,3 +75,28 @@ def test_runs_on_a_dataset_and_refuses_a_missing_folder(tiny_root, capsys):
     with pytest.raises(SystemExit):
         photometric_signal.main(["--data-folder", str(tiny_root), "--checkpoint", str(tiny_root / "none.pth")])
     assert "--checkpoint" in capsys.readouterr().err
+
+
+def plane_pair(lidar_depth: float):
+    """The translated 10 m plane of the test above, its LiDAR reading ``lidar_depth`` metres."""
+    gen = torch.Generator().manual_seed(1)
+    rgb = 255 * torch.rand(3, 24, 40, generator=gen)
+    sparse = torch.zeros(1, 24, 40)
+    sparse[:, 6::3, ::2] = lidar_depth
+    pose = torch.eye(4)
+    pose[0, 3] = 1.0
+    return {"rgb": rgb, "rgb_near": torch.roll(rgb, shifts=3, dims=2), "d": sparse, "pose": pose,
+            "K": torch.tensor([[30.0, 0, 20], [0, 30.0, 12], [0, 0, 1]])}
+
+
+def test_the_lidar_scale_optimum_finds_a_lidar_that_reads_too_near():
+    exact = photometric_signal.lidar_scale_curves(plane_pair(10.0))
+    assert list(exact) == ["10-20 m"]  # bands are [low, high)
+    table = photometric_signal.summarise_lidar_scales([exact])
+    assert "| 10-20 m |" in table and "x1.000 |" in table
+    near = photometric_signal.lidar_scale_curves(plane_pair(9.6))  # 4 % short: the optimum is x 10 / 9.6
+    curve, n_points = near["< 10 m"]
+    optimum = photometric_signal.parabola_minimum(photometric_signal.FINE_SCALES, curve / n_points)
+    assert optimum == pytest.approx(10 / 9.6, abs=0.01)
+    assert photometric_signal.parabola_minimum((1.0, 1.1, 1.2), np.array([3.0, 2.0, 1.0])) == 1.2  # at an end
+    assert photometric_signal.parabola_minimum((1.0, 1.1, 1.2), np.array([2.0, 1.0, 2.0])) == pytest.approx(1.1)
