@@ -33,6 +33,8 @@ from dataloaders.lidar_icp import icp_point_to_plane, range_filter  # noqa: E402
 from dataloaders.pose_estimator import METHODS, PoseEstimator, rotation_angle_deg  # noqa: E402
 from dataloaders.raw_loader import find_raw_drives  # noqa: E402
 from dataloaders.velodyne import load_velodyne_bin, project_velodyne  # noqa: E402
+from scripts.evaluate_pose import finite_or_none  # noqa: E402
+from scripts.experiment_utils import write_json  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -161,11 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as error:
         print(f"check_pose_lidar.py: error: {error}", file=sys.stderr)
         return 2
-    text = json.dumps(summary, indent=2)
-    print(text)
+    summary = finite_or_none(summary)
+    print(json.dumps(summary, indent=2, allow_nan=False))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        write_json(args.out, summary)
     return 0
 
 
