@@ -274,6 +274,10 @@ def _add_loss_options(group) -> None:
                             "network input while the depth loss still scores them, so sparse-depth supervision "
                             "teaches interpolation instead of copying (beyond the paper; default 0 = off, or the "
                             "--loss-preset's)")
+    group.add_argument("--drop-input-sampling", default="fixed", choices=("fixed", "uniform"),
+                       help="with --drop-input-points F: hide the fraction F of every sample's points (fixed), or "
+                            "a fraction drawn per sample uniformly from [0, F) (uniform: the network also learns "
+                            "to correct the fill of a nearly whole scan, which is what it gets at test time)")
     group.add_argument("--drop-loss", default="all", choices=("all", "dropped"),
                        help="with --drop-input-points in the sparse modes: the depth loss scores all LiDAR "
                             "points (all) or only the hidden ones (dropped: predict what the input does not "
@@ -533,6 +537,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
+    if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
+        raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):
         raise ValueError(f"--sparsify {args.sparsify!r}: expected beams:K, uniform:N or uniform_match_beams:K "
                          "(counts >= 1)")

@@ -489,7 +489,8 @@ class Trainer:
         """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
         inputs = targets = batch
         if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
-            inputs = drop_input_points(batch, self.args.drop_input_points)
+            inputs = drop_input_points(batch, self.args.drop_input_points,
+                                       getattr(self.args, "drop_input_sampling", "fixed"))
             if getattr(self.args, "drop_loss", "all") == "dropped":  # score only the hidden points
                 targets = {**batch, "d": torch.where(inputs["d"] > 0, torch.zeros_like(batch["d"]), batch["d"])}
         with autocast(self.device, self.amp_dtype):

@@ -253,10 +253,16 @@ def model_inputs(batch: Mapping[str, Any], modality: str) -> dict[str, torch.Ten
     return {key: batch[key] for key in required_keys(modality)}
 
 
-def drop_input_points(batch: Mapping[str, Any], fraction: float) -> dict[str, Any]:
+def drop_input_points(batch: Mapping[str, Any], fraction: float, sampling: str = "fixed") -> dict[str, Any]:
     """A shallow copy of ``batch`` whose "d" (N x 1 x H x W metres) has each valid point zeroed with
-    probability ``fraction``; the caller keeps the original batch as the loss target."""
+    probability ``fraction`` ("fixed") or, per sample, with a probability drawn uniformly from
+    [0, ``fraction``) ("uniform": the network also sees nearly whole scans, as at test time); the caller
+    keeps the original batch as the loss target."""
     depth = batch["d"]
+    if sampling == "uniform":
+        fraction = fraction * torch.rand((depth.shape[0], 1, 1, 1), device=depth.device)
+    elif sampling != "fixed":
+        raise ValueError(f"sampling must be 'fixed' or 'uniform', got {sampling!r}")
     keep = torch.rand(depth.shape, device=depth.device) >= fraction
     return {**batch, "d": torch.where(keep, depth, torch.zeros_like(depth))}
 

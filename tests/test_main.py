@@ -135,6 +135,23 @@ def test_drop_input_points_hides_points_from_the_input_only(capsys):
     assert "--drop-input-points" in capsys.readouterr().err
 
 
+def test_uniform_drop_sampling_draws_one_fraction_per_sample_below_f(capsys):
+    torch.manual_seed(1)
+    d = torch.rand(64, 1, 30, 40) * 20 + 1
+    dropped = wiring.drop_input_points({"d": d}, 0.5, "uniform")["d"]
+    shares = 1 - (dropped > 0).flatten(1).float().mean(dim=1)  # per sample: the fraction hidden
+    assert shares.max() < 0.56 and shares.min() < 0.1 and shares.std() > 0.1  # spread over [0, 0.5)
+    assert 0.2 < shares.mean() < 0.3
+    assert torch.equal(dropped[dropped > 0], d[dropped > 0])
+    with pytest.raises(ValueError, match="sampling"):
+        wiring.drop_input_points({"d": d}, 0.5, "beta")
+    with pytest.raises(SystemExit):
+        options.parse_args(["--drop-input-sampling", "uniform"])
+    assert "--drop-input-sampling uniform needs --drop-input-points" in capsys.readouterr().err
+    assert options.parse_args(["--drop-input-points", "0.5", "--drop-input-sampling", "uniform"]).drop_input_sampling \
+        == "uniform"
+
+
 def test_train_crop_larger_than_the_crop_is_refused_before_training(tiny_root, tmp_path, capsys):
     assert main.main(tiny_args(tiny_root, tmp_path / "results", "-m", "sparse", "-i", "d",
                                "--train-crop", "32", "256")) == 2
