@@ -124,8 +124,12 @@ def check_drive(frames: DriveFrames, estimator: PoseEstimator, args: argparse.Na
             rows.append({"start": start, "end": start + args.window, "pnp_failed": True})
             continue
         T_pnp = np.linalg.multi_dot([np.eye(4)] + poses[::-1])  # T_{n-1} ... T_1 T_0
-        T_icp, icp = icp_camera(frames, start, start + args.window, T_pnp)
-        T_icp_step, _ = icp_camera(frames, start, start + args.step, poses[0])
+        try:
+            T_icp, icp = icp_camera(frames, start, start + args.window, T_pnp)
+            T_icp_step, _ = icp_camera(frames, start, start + args.step, poses[0])
+        except ValueError as error:  # the scans do not overlap at the PnP pose: PnP is far off
+            rows.append({"start": start, "end": start + args.window, "pnp_failed": False, "icp_failed": str(error)})
+            continue
         pnp_m, icp_m = float(np.linalg.norm(T_pnp[:3, 3])), float(np.linalg.norm(T_icp[:3, 3]))
         rows.append({"start": start, "end": start + args.window, "pnp_failed": False,
                      "pnp_translation_m": pnp_m, "icp_translation_m": icp_m,
@@ -138,12 +142,14 @@ def check_drive(frames: DriveFrames, estimator: PoseEstimator, args: argparse.Na
 
 
 def summarise(rows: list[dict]) -> dict:
-    ok = [r for r in rows if not r["pnp_failed"]]
+    ok = [r for r in rows if not r["pnp_failed"] and "icp_failed" not in r]
     ratios = np.array([r["ratio_pnp_to_icp"] for r in ok])
     step_ratios = np.array([r["step_pnp_translation_m"] / r["step_icp_translation_m"] for r in ok])
+    counts = {"n_windows": len(rows), "n_pnp_failed": sum(r["pnp_failed"] for r in rows),
+              "n_icp_failed": sum("icp_failed" in r for r in rows)}
     if not len(ratios):
-        return {"n_windows": len(rows), "n_pnp_failed": len(rows)}
-    return {"n_windows": len(rows), "n_pnp_failed": len(rows) - len(ok),
+        return counts
+    return {**counts,
             "median_ratio_pnp_to_icp": float(np.median(ratios)),
             "min_ratio": float(ratios.min()), "max_ratio": float(ratios.max()),
             "median_rotation_difference_deg": float(np.median([r["rotation_difference_deg"] for r in ok])),

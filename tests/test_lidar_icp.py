@@ -92,3 +92,13 @@ def test_real_drive_pnp_chain_matches_the_lidar(tmp_path, capsys):
     assert 1.2 < window["icp_translation_m"] < 1.8
     assert abs(window["ratio_pnp_to_icp"] - 1) < 0.02 and window["rotation_difference_deg"] < 0.3
     assert json.loads(capsys.readouterr().out) == json.loads(out.read_text())
+
+
+def test_summary_counts_failed_windows_apart():
+    ok = {"pnp_failed": False, "ratio_pnp_to_icp": 1.02, "rotation_difference_deg": 0.1,
+          "step_pnp_translation_m": 0.6, "step_icp_translation_m": 0.5}
+    rows = [{"pnp_failed": True}, {"pnp_failed": False, "icp_failed": "no overlap"}, ok, dict(ok, ratio_pnp_to_icp=0.98)]
+    summary = check_pose_lidar.summarise(rows)
+    assert (summary["n_windows"], summary["n_pnp_failed"], summary["n_icp_failed"]) == (4, 1, 1)
+    assert summary["median_ratio_pnp_to_icp"] == pytest.approx(1.0) and summary["median_step_ratio_pnp_to_icp"] == 1.2
+    assert check_pose_lidar.summarise(rows[:2]) == {"n_windows": 2, "n_pnp_failed": 1, "n_icp_failed": 1}
