@@ -47,6 +47,7 @@ def test_the_self_supervised_recipe_is_the_measured_one():
     (argv,) = main_commands((SCRIPTS_DIR / "train_synthetic_selfsup.sh").read_text())
     args = options.parse_args(argv)
     assert (args.train_mode, args.scaffold, args.w_photo, args.lr, args.lr_step, args.epochs) == \
-        ("sparse+photo", "ipbasic", 10.0, 2e-4, 4, 12)
-    assert (args.photo_ssim, args.drop_input_points, args.ema_decay) == (True, 0.5, 0.99)
+        ("sparse+photo", "ipbasic", 10.0, 2e-4, 2, 12)
+    assert (args.photo_ssim, args.drop_input_points, args.drop_input_sampling, args.ema_decay) == \
+        (True, 0.5, "uniform", 0.99)
     assert args.final_eval and args.max_train_samples in (None, 0)
