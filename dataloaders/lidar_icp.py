@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dataloaders.pose_estimator import pose_from_rvec
+
 
 @dataclass
 class IcpResult:
@@ -68,16 +70,6 @@ def point_normals(points: np.ndarray, tree: cKDTree, n_neighbours: int = 10,
     return eigenvectors[:, :, 0], eigenvalues[:, 1] > planarity * eigenvalues[:, 0]
 
 
-def _small_rotation(omega: np.ndarray) -> np.ndarray:
-    """3 x 3 rotation for the rotation vector ``omega`` (Rodrigues)."""
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = omega / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
-
-
 def icp_point_to_plane(source: np.ndarray, target: np.ndarray, T_init: np.ndarray | None = None,
                        max_iterations: int = 50, max_distance: float = 0.5, huber_m: float = 0.05,
                        tolerance: float = 1e-7) -> IcpResult:
@@ -114,10 +106,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray, T_init: np.ndarra
         weight = 1.0 / np.maximum(1.0, np.abs(residual) / huber_m)
         hessian = jacobian.T @ (jacobian * weight[:, None])
         update = -np.linalg.solve(hessian, jacobian.T @ (weight * residual))
-        step = np.eye(4)
-        step[:3, :3] = _small_rotation(update[:3])
-        step[:3, 3] = update[3:]
-        T = step @ T
+        T = pose_from_rvec(update[:3], update[3:]) @ T
         if np.linalg.norm(update) < tolerance:
             converged = True
             break

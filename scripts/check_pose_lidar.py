@@ -27,7 +27,8 @@ if __package__ in (None, ""):
 
 import numpy as np  # noqa: E402
 
-from dataloaders.calibration import read_intrinsics, read_projection, read_rect_00, read_rigid  # noqa: E402
+from dataloaders.calibration import (read_intrinsics, read_projection, read_rect_00, read_rigid,  # noqa: E402
+                                     velo_to_image)
 from dataloaders.depth_io import read_rgb  # noqa: E402
 from dataloaders.lidar_icp import icp_point_to_plane, range_filter  # noqa: E402
 from dataloaders.pose_estimator import METHODS, PoseEstimator, rotation_angle_deg  # noqa: E402
@@ -78,9 +79,11 @@ class DriveFrames:
             raise FileNotFoundError(f"{self.scan_dir}: no Velodyne scans (the check needs velodyne_points/data)")
         images = {int(p.stem) for p in self.image_dir.glob("*.png")}
         self.frames = sorted(images & {int(p.stem) for p in self.scan_dir.glob("*.bin")})
-        self.K = read_intrinsics(drive.calib_dir / "calib_cam_to_cam.txt", camera)
+        cam_to_cam = drive.calib_dir / "calib_cam_to_cam.txt"
+        self.K = read_intrinsics(cam_to_cam, camera)
         self.T_cam_velo = camera_from_velodyne(drive.calib_dir, camera)
-        self.P_velo_to_img = self.K @ self.T_cam_velo[:3]
+        self.P_velo_to_img = velo_to_image(cam_to_cam, drive.calib_dir / "calib_velo_to_cam.txt", camera)  # the loader's
+        self._step_poses: dict[tuple[int, int], np.ndarray | None] = {}
 
     def scan(self, frame: int) -> np.ndarray:
         return load_velodyne_bin(self.scan_dir / f"{frame:010d}.bin")
@@ -92,17 +95,20 @@ class DriveFrames:
         return project_velodyne(self.scan(frame), self.P_velo_to_img, image_hw)
 
 
+    def pnp(self, estimator: PoseEstimator, cur: int, near: int) -> np.ndarray | None:
+        """PnP ``T_{cur->near}`` (camera frame), None on failure; computed once per pair (windows overlap)."""
+        if (cur, near) not in self._step_poses:
+            rgb = self.rgb(cur)
+            result = estimator.estimate(rgb, self.depth(cur, rgb.shape[:2]), self.rgb(near), self.K)
+            self._step_poses[cur, near] = result.T if result.success else None
+        return self._step_poses[cur, near]
+
+
 def step_poses(frames: DriveFrames, estimator: PoseEstimator, start: int, window: int,
                step: int) -> list[np.ndarray] | None:
     """The PnP poses ``T_{f->f+step}`` (camera frame) for f = start, start + step, ..; None if one failed."""
-    poses = []
-    for cur in range(start, start + window, step):
-        rgb = frames.rgb(cur)
-        result = estimator.estimate(rgb, frames.depth(cur, rgb.shape[:2]), frames.rgb(cur + step), frames.K)
-        if not result.success:
-            return None
-        poses.append(result.T)
-    return poses
+    poses = [frames.pnp(estimator, cur, cur + step) for cur in range(start, start + window, step)]
+    return None if any(T is None for T in poses) else poses
 
 
 def icp_camera(frames: DriveFrames, source: int, target: int, T_init_cam: np.ndarray):

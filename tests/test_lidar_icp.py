@@ -5,7 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from dataloaders.lidar_icp import _small_rotation, icp_point_to_plane, range_filter
+from dataloaders.lidar_icp import icp_point_to_plane, range_filter
+from dataloaders.pose_estimator import pose_from_rvec
 from scripts import check_pose_lidar
 from tests.conftest import realdata
 
@@ -25,10 +26,7 @@ def sample_room(rng: np.random.Generator, n_per_plane: int = 3000) -> np.ndarray
 
 
 def rigid(rotation_vector, translation) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = _small_rotation(np.asarray(rotation_vector, dtype=np.float64))
-    T[:3, 3] = translation
-    return T
+    return pose_from_rvec(np.asarray(rotation_vector, dtype=np.float64), np.asarray(translation, dtype=np.float64))
 
 
 def test_icp_recovers_a_known_motion_from_independent_samples():
