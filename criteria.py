@@ -41,6 +41,7 @@ from inverse_warp import inverse_warp, scale_intrinsics_pooled
 
 TRAIN_MODES = ("dense", "sparse", "photo", "sparse+photo", "dense+photo")
 SMOOTHNESS_KINDS = ("second", "edge1")
+AUTOMASK_REGIONS = ("all", "lidar-view")
 # The SSIM error lives in [0, 1] (images / 255, channel mean); times 3 x 255 it spans the same
 # range [0, 765] as the default error (channel sum of |difference| in 0..255 units).
 SSIM_ERROR_SCALE = 3 * 255.0
@@ -273,6 +274,9 @@ class PhotometricLoss(nn.Module):
       over the frames with a valid pose) is lower than the warped error, i.e. pixels that look static
       relative to the camera (objects moving with it, a camera at rest) -- monodepth2's auto-masking,
       except that masked pixels are excluded from the mean instead of kept at their identity error.
+      ``forward(automask_exempt=...)`` names pixels the auto-mask never drops (``DepthCompletionLoss``
+      with ``photo_automask_region="lidar-view"``: the rows above the LiDAR, whose fill starts too near;
+      there the unwarped frame always wins at first, so the auto-mask would keep the depth where it is).
     """
 
     def __init__(self, scales: Sequence[int] = (2, 4, 8, 16, 32), use_ssim: bool = False,
@@ -290,7 +294,8 @@ class PhotometricLoss(nn.Module):
         self.mask_threshold = mask_threshold
 
     def forward(self, pred: torch.Tensor, rgb: torch.Tensor, rgb_near, pose, K: torch.Tensor,
-                mask: torch.Tensor | None = None, pose_valid=None) -> torch.Tensor:
+                mask: torch.Tensor | None = None, pose_valid=None,
+                automask_exempt: torch.Tensor | None = None) -> torch.Tensor:
         """Photometric loss of the predicted depth.
 
         Args:
@@ -303,6 +308,8 @@ class PhotometricLoss(nn.Module):
                 without LiDAR); None = every pixel.
             pose_valid: optional ``N`` bools; when ``rgb_near`` is a list, a list of them (entries may
                 be None = all valid) matching it. Samples whose pose is not valid contribute nothing.
+            automask_exempt: optional ``N x 1 x H x W`` bool, pixels the auto-mask never drops (a pooled
+                pixel is exempt when more than half of its sub-pixels are); ignored without ``automask``.
         Returns:
             scalar, the sum over scales of ``mean error / s``.
         """
@@ -318,15 +325,19 @@ class PhotometricLoss(nn.Module):
             counted = torch.ones_like(_pool(pred, s, dtype), dtype=torch.bool)
             if mask is not None:
                 counted = _pool(mask, s, dtype) > self.mask_threshold
+            exempt = None
+            if self.automask and automask_exempt is not None:
+                exempt = _pool(automask_exempt, s, dtype) > self.mask_threshold
             K_s = torch.as_tensor(scale_intrinsics_pooled(K, s), dtype=dtype)
             error, valid = self._scale_error(_pool(pred, s, dtype), _pool(rgb, s, dtype),
                                              [_pool(n, s, dtype) for n in nears], [p.to(dtype) for p in poses],
-                                             flags, K_s)
+                                             flags, K_s, exempt)
             total = total + _masked_mean(error, valid & counted) / s
         return total
 
-    def _scale_error(self, pred, rgb, nears, poses, flags, K):
-        """Per-pixel error ``N x 1 x h x w`` and its validity (bool) at one scale."""
+    def _scale_error(self, pred, rgb, nears, poses, flags, K, exempt=None):
+        """Per-pixel error ``N x 1 x h x w`` and its validity (bool) at one scale; ``exempt``: ``N x 1 x h x w``
+        bool pixels the auto-mask keeps, or None."""
         errors, valids, identity = [], [], []
         for near, T, flag in zip(nears, poses, flags):
             warped, valid = inverse_warp(near, pred, T, K)
@@ -350,7 +361,10 @@ class PhotometricLoss(nn.Module):
             identity = torch.stack(identity)
             ceiling = identity.max() + error.detach().max() + 1
             best_identity = torch.where(flags_, identity, ceiling).min(dim=0).values
-            any_valid = any_valid & ~(best_identity < error.detach())
+            static = best_identity < error.detach()
+            if exempt is not None:
+                static = static & ~exempt
+            any_valid = any_valid & ~static
         return error, any_valid
 
 
@@ -401,7 +415,8 @@ class DepthCompletionLoss(nn.Module):
     Photometric modes need ``rgb``, ``rgb_near``, ``pose``, ``K`` (and use ``pose_valid`` if present);
     with ``photo_min_reproj`` also ``rgb_near2``, ``pose2`` (and ``pose_valid2`` if present).
     Switches beyond the paper (off by default): ``photo_ssim``, ``photo_min_reproj``,
-    ``photo_automask`` (see ``PhotometricLoss``), ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``,
+    ``photo_automask`` (see ``PhotometricLoss``; ``photo_automask_region="lidar-view"`` applies it only from
+    each sample's first LiDAR row down), ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``,
     uses ``batch["rgb"]``) instead of the paper's ``"second"``, and ``sparse_outlier_removal``
     (``remove_sparse_outliers`` applied to ``batch["d"]`` before the depth loss; the removed points
     then also count as "without LiDAR" for the photometric mask). A term whose weight is 0 is not
@@ -412,7 +427,7 @@ class DepthCompletionLoss(nn.Module):
                  photo_scales: Sequence[int] = (2, 4, 8, 16, 32), *, photo_ssim: bool = False,
                  photo_min_reproj: bool = False, photo_automask: bool = False, smooth: str = "second",
                  sparse_outlier_removal: bool = False, outlier_kernel: int = 7, outlier_threshold: float = 1.5,
-                 photo_mask_threshold: float = 0.5, photo_region: str = "all"):
+                 photo_mask_threshold: float = 0.5, photo_region: str = "all", photo_automask_region: str = "all"):
         super().__init__()
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; valid modes: {', '.join(TRAIN_MODES)}")
@@ -423,6 +438,9 @@ class DepthCompletionLoss(nn.Module):
             raise ValueError(f"unknown smooth {smooth!r}; valid: {', '.join(SMOOTHNESS_KINDS)}")
         if photo_region not in PHOTO_REGIONS:
             raise ValueError(f"unknown photo_region {photo_region!r}; valid: {', '.join(PHOTO_REGIONS)}")
+        if photo_automask_region not in AUTOMASK_REGIONS:
+            raise ValueError(f"unknown photo_automask_region {photo_automask_region!r}; valid: "
+                             f"{', '.join(AUTOMASK_REGIONS)}")
         if w_photo < 0 or w_smooth < 0:
             raise ValueError(f"loss weights must be >= 0, got w_photo={w_photo}, w_smooth={w_smooth}")
         self.train_mode = train_mode
@@ -431,6 +449,7 @@ class DepthCompletionLoss(nn.Module):
         self.photometric = PhotometricLoss(photo_scales, use_ssim=photo_ssim, min_reproj=photo_min_reproj,
                                            automask=photo_automask, mask_threshold=photo_mask_threshold)
         self.photo_region = photo_region
+        self.photo_automask_region = photo_automask_region
         self.smooth_kind = smooth
         self.smoothness = SmoothnessLoss() if smooth == "second" else EdgeAwareSmoothnessLoss()
         self.sparse_outlier_removal = sparse_outlier_removal
@@ -463,8 +482,11 @@ class DepthCompletionLoss(nn.Module):
         if self.photo_region == "above-lidar":
             above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above-lidar"))
             mask = above if mask is None else mask & above
+        exempt = None
+        if self.photometric.automask and self.photo_automask_region == "lidar-view":
+            exempt = rows_above_lidar(_require(batch, "d", mode + " with photo_automask_region lidar-view"))
         return self.photometric(pred, _require(batch, "rgb", mode), nears, poses, _require(batch, "K", mode),
-                                mask=mask, pose_valid=flags)
+                                mask=mask, pose_valid=flags, automask_exempt=exempt)
 
     def forward(self, pred: torch.Tensor, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
         """pred: ``N x 1 x H x W`` predicted depth, metres; batch: the loader's dict (docs/conventions.md).

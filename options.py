@@ -291,6 +291,9 @@ def _add_loss_options(group) -> None:
     group.add_argument("--photo-min-reproj", action="store_true",
                        help="per-pixel minimum over nearby frames (monodepth2)")
     group.add_argument("--photo-automask", action="store_true", help="monodepth2 auto-masking")
+    group.add_argument("--photo-automask-region", default="all", choices=("all", "lidar-view"),
+                       help="where --photo-automask drops pixels: all, or lidar-view (from each sample's first "
+                            "LiDAR row down; the rows above, whose fill starts too near, always count)")
     group.add_argument("--photo-region", default="all", choices=("all", "above-lidar"),
                        help="pixels the photometric term scores: all (the paper's: every pixel without a "
                             "depth target) or above-lidar (only the rows above each sample's first LiDAR row, "
@@ -539,6 +542,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
     if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
         raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
+    if args.photo_automask_region != "all" and not args.photo_automask:
+        raise ValueError(f"--photo-automask-region {args.photo_automask_region} needs --photo-automask")
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):
         raise ValueError(f"--sparsify {args.sparsify!r}: expected beams:K, uniform:N or uniform_match_beams:K "
                          "(counts >= 1)")

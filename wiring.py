@@ -232,7 +232,8 @@ def build_criterion(args: Namespace):
                                w_smooth=args.w_smooth, photo_ssim=args.photo_ssim,
                                photo_min_reproj=args.photo_min_reproj, photo_automask=args.photo_automask,
                                smooth=args.smooth, sparse_outlier_removal=args.sparse_outlier_removal,
-                               photo_region=args.photo_region, **extra)
+                               photo_region=args.photo_region,
+                               photo_automask_region=args.photo_automask_region, **extra)
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device, channels_last: bool = False,

@@ -18,15 +18,8 @@ WORK=${2:-results/real_checkpoint}
 PY=${PYTHON:-.venv/bin/python}
 EPOCHS=${EPOCHS:-8}  # the shipped weights: best val epoch (3) of this run
 
-RAW="$WORK/raw/2011_09_26"
-DRIVE="$RAW/2011_09_26_drive_0001_sync"
-mkdir -p "$DRIVE"
-for name in calib_cam_to_cam.txt calib_velo_to_cam.txt; do
-  ln -sfn "$(realpath "$REAL/packnet_kitti_tiny/2011_09_26/$name")" "$RAW/$name"
-done
-for name in image_02 velodyne_points; do
-  ln -sfn "$(realpath "$REAL/udacity_sfnd_kitti/2011_09_26/$name")" "$DRIVE/$name"
-done
+bash scripts/link_udacity_raw.sh "$REAL" "$WORK/raw"
+DRIVE="$WORK/raw/2011_09_26/2011_09_26_drive_0001_sync"
 
 if [ ! -f "$WORK/targets/accumulation.json" ]; then
   "$PY" scripts/accumulate_lidar.py --drive "$DRIVE" --out "$WORK/targets" --window 5 --val-frames 4 --workers 2

@@ -309,6 +309,27 @@ def test_photo_region_above_lidar_leaves_the_lidar_rows_to_the_sparse_term():
         DepthCompletionLoss("photo", photo_region="left")
 
 
+def test_automask_region_lidar_view_keeps_the_rows_above_the_lidar():
+    """A static nearby frame (camera at rest): the auto-mask drops every pixel, except, with
+    ``lidar-view``, the rows above the first LiDAR row, which keep their photometric gradient."""
+    batch = full_batch()
+    batch["rgb_near"] = batch["rgb"].clone()  # the unwarped frame explains every pixel
+    batch["d"] = torch.zeros_like(batch["d"])
+    batch["d"][:, :, HEIGHT // 2:, ::7] = 8.0  # LiDAR from the middle row down
+    grads = {}
+    for region in ("all", "lidar-view"):
+        pred = depth_map(PLANE_Z * 1.2, requires_grad=True)
+        loss = DepthCompletionLoss("sparse+photo", w_smooth=0.0, photo_scales=(2,), photo_automask=True,
+                                   photo_automask_region=region)
+        loss._photometric(pred, batch, batch["d"]).backward()
+        grads[region] = pred.grad[0, 0]
+    top, bottom = slice(0, HEIGHT // 2 - 2), slice(HEIGHT // 2 + 2, HEIGHT)
+    assert grads["all"].abs().sum() == 0
+    assert grads["lidar-view"][top].abs().sum() > 0 and grads["lidar-view"][bottom].abs().sum() == 0
+    with pytest.raises(ValueError, match="photo_automask_region"):
+        DepthCompletionLoss("photo", photo_automask=True, photo_automask_region="above")
+
+
 def test_unknown_mode_and_options_raise():
     with pytest.raises(ValueError) as info:
         DepthCompletionLoss("semi")

@@ -152,6 +152,14 @@ def test_uniform_drop_sampling_draws_one_fraction_per_sample_below_f(capsys):
         == "uniform"
 
 
+def test_automask_region_needs_the_automask(capsys):
+    with pytest.raises(SystemExit):
+        options.parse_args(["-m", "sparse+photo", "--photo-automask-region", "lidar-view"])
+    assert "--photo-automask-region lidar-view needs --photo-automask" in capsys.readouterr().err
+    args = options.parse_args(["-m", "sparse+photo", "--photo-automask", "--photo-automask-region", "lidar-view"])
+    assert wiring.build_criterion(args).photo_automask_region == "lidar-view"
+
+
 def test_train_crop_larger_than_the_crop_is_refused_before_training(tiny_root, tmp_path, capsys):
     assert main.main(tiny_args(tiny_root, tmp_path / "results", "-m", "sparse", "-i", "d",
                                "--train-crop", "32", "256")) == 2

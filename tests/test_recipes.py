@@ -1,5 +1,5 @@
-"""The recorded recipes and studies (scripts/train_*.sh, study_kitti_scale_berhu.sh): every main.py command in
-them is one main.py accepts."""
+"""The recorded recipes and studies (scripts/train_*.sh, study_kitti_scale_berhu.sh, study_real_drive_photo.sh):
+every main.py command in them is one main.py accepts."""
 from __future__ import annotations
 
 import re
@@ -12,20 +12,36 @@ import options
 
 SCRIPTS_DIR = Path(__file__).resolve().parents[1] / "scripts"
 # study_training_aids.sh builds its commands from a bash array: not parsed here
-SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), SCRIPTS_DIR / "study_kitti_scale_berhu.sh"])
+SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), SCRIPTS_DIR / "study_kitti_scale_berhu.sh",
+                  SCRIPTS_DIR / "study_real_drive_photo.sh"])
 
 
 def main_commands(text: str) -> list[list[str]]:
     """The argument lists of the ``"$PY" main.py ...`` lines of a shell script, continuation lines joined,
-    shell variables replaced by their ``NAME=${NAME:-default}`` default, or else by a placeholder word."""
+    shell variables replaced by their ``NAME=${NAME:-default}`` default, or else by ``0`` (a path or a loop's
+    seed alike), output redirections dropped. A command that passes its function's arguments on (``"$@"``,
+    the ``run NAME OPTIONS...`` helper of the studies) is returned once per ``run`` line, with that line's
+    options in place of ``"$@"``."""
     joined = re.sub(r"\\\n\s*", " ", text)
     defaults = dict(re.findall(r"^(\w+)=\$\{\w+:-([^}]*)\}", joined, flags=re.M))
+
+    def words(line: str) -> list[str]:
+        return shlex.split(re.sub(r"\$\{?(\w+)\}?", lambda m: defaults.get(m.group(1), "0"), line))
+
+    lines = [line.strip() for line in joined.splitlines()]
+    run_lines = [words(line)[2:] for line in lines if line.startswith("run ")]
     commands = []
-    for line in joined.splitlines():
-        line = line.strip()
+    for line in lines:
         if line.startswith('"$PY" main.py '):
-            line = re.sub(r"\$\{?(\w+)\}?", lambda m: defaults.get(m.group(1), "X"), line)
-            commands.append(shlex.split(line)[2:])
+            argv = words(line.replace('"$@"', "PASS_THROUGH"))[2:]
+            if ">" in argv or ">>" in argv:  # the redirection and everything after it
+                argv = argv[:min(argv.index(r) for r in (">", ">>") if r in argv)]
+            if "PASS_THROUGH" not in argv:
+                commands.append(argv)
+                continue
+            assert run_lines, 'a main.py command passes "$@" on, but the script has no run line'
+            at = argv.index("PASS_THROUGH")
+            commands.extend(argv[:at] + options_ + argv[at + 1:] for options_ in run_lines)
     return commands
 
 
@@ -51,3 +67,12 @@ def test_the_self_supervised_recipe_is_the_measured_one():
     assert (args.photo_ssim, args.drop_input_points, args.drop_input_sampling, args.ema_decay) == \
         (True, 0.5, "uniform", 0.99)
     assert args.final_eval and args.max_train_samples in (None, 0)
+
+
+def test_the_real_drive_study_runs_sparse_against_sparse_photo_with_and_without_the_masks():
+    commands = main_commands((SCRIPTS_DIR / "study_real_drive_photo.sh").read_text())
+    trainings = [options.parse_args(argv) for argv in commands if "--evaluate" not in argv]
+    modes = {(a.train_mode, a.photo_min_reproj, a.photo_automask) for a in trainings}
+    assert modes == {("sparse", False, False), ("sparse+photo", False, False), ("sparse+photo", True, True)}
+    assert {(a.data_layout, a.scaffold, a.epochs, a.drop_input_points) for a in trainings} == \
+        {("kitti_raw", "ipbasic", 5, 0.2)}

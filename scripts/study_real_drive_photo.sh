@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# sparse vs sparse+photo on the real Udacity drive (README: "Does the photometric term earn its place?"),
+# recorded as a script.
+#
+#   bash scripts/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR]      (SEEDS="0 1 2" by default)
+#
+# Data: the 40 real KITTI raw frames of ../shared/realdata/udacity_sfnd_kitti as a raw tree
+# (scripts/link_udacity_raw.sh); frames 36-39 are the val block, scored on their held-out LiDAR (10 % of
+# each scan, never an input). No ground truth anywhere. Every run: ResNet-18 width 16, rgbd, refining the
+# IP-Basic fill (--scaffold ipbasic), 5 epochs of the 33 training frames (~45 steps), berHu, a fifth of the
+# input points hidden, weight average; full 375 x 1242 frames (the band above the LiDAR included).
+# Runs per seed (~6.5-9 min each on the 2-core machine):
+#   sparse       -m sparse
+#   photo        -m sparse+photo --w-photo 10 --photo-ssim
+#   photo_masks  the same + --photo-min-reproj --photo-automask (frames t-k and t+k, per-pixel minimum;
+#                pixels the unwarped frame explains better are left out)
+# Prints per run: held-out RMSE / MAE (mm) and the photometric error above the LiDAR on the val frames.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+REAL=${1:-../shared/realdata}
+WORK=${2:-results/real_drive_photo}
+PY=${PYTHON:-.venv/bin/python}
+SEEDS=${SEEDS:-"0 1 2"}
+RAW="$WORK/raw"
+bash scripts/link_udacity_raw.sh "$REAL" "$RAW"
+mkdir -p "$WORK/runs"
+
+run() {  # name, main.py options of the mode...
+  local name=$1; shift
+  [ -f "$WORK/runs/$name/eval_val.json" ] && return 0
+  "$PY" main.py --data-folder "$RAW" --data-layout kitti_raw -i rgbd -l 18 --width 16 --scaffold ipbasic \
+    --lr 5e-4 --lr-step 8 -b 4 --epochs 5 -c berhu --drop-input-points 0.2 --ema-decay 0.99 --no-progress \
+    --result-dir "$WORK/runs" --run-name "$name" "$@" > "$WORK/runs/$name.log" 2>&1
+  "$PY" main.py --evaluate "$WORK/runs/$name/last.pth" --baselines --data-folder "$RAW" --data-layout kitti_raw \
+    >> "$WORK/runs/$name.log" 2>&1
+}
+
+checkpoints=()
+for seed in $SEEDS; do
+  run "sparse_s$seed" -m sparse --seed "$seed"
+  run "photo_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --seed "$seed"
+  run "photo_masks_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask --seed "$seed"
+  checkpoints+=(--checkpoint "$WORK/runs/sparse_s$seed/last.pth" --checkpoint "$WORK/runs/photo_s$seed/last.pth"
+                --checkpoint "$WORK/runs/photo_masks_s$seed/last.pth")
+done
+
+echo "held-out LiDAR of the val frames (RMSE / MAE mm):"
+"$PY" - "$WORK"/runs/*/eval_val.json <<'EOF'
+import json, sys
+from pathlib import Path
+for path in sys.argv[1:]:
+    results = json.loads(Path(path).read_text())["results"]
+    model, fill = results["model"]["gt"], results["ip_basic"]["gt"]
+    print(f"{Path(path).parent.name:16s} model {model['rmse']:6.0f} / {model['mae']:4.0f}   "
+          f"IP-Basic {fill['rmse']:6.0f} / {fill['mae']:4.0f}")
+EOF
+echo "photometric error above the LiDAR on the val frames (columns folder/last; 'fill x1' = IP-Basic):"
+"$PY" scripts/photometric_signal.py --data-folder "$RAW" --data-layout kitti_raw --split val "${checkpoints[@]}"
