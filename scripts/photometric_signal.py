@@ -16,7 +16,8 @@ pixel at its fill depth beyond where it would be at infinity: only that part of 
 depth). A second table scales the LiDAR depths themselves by 0.90 .. 1.12 and gives, per LiDAR
 depth band, the scale the photometric error prefers at the LiDAR's own pixels: x1 means the two
 agree; anything else is a bias a photometric term teaches inside the LiDAR's view (poses, calibration,
-sensor timing). ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
+sensor timing); each band is also split by the auto-mask's test (``--photo-automask``) at the LiDAR depth:
+the pixels the unwarped frame explains better, which the auto-mask leaves out, and the rest. ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
 prediction, which scores a model where no GT exists (above the LiDAR of a real drive); use
 ``--split val`` (frames it did not train on).
 
@@ -40,6 +41,9 @@ SCALES = (0.5, 0.8, 1.0, 1.25, 2.0, 4.0)
 REGIONS = ("lidar", "above")
 FINE_SCALES = tuple(round(0.90 + 0.02 * i, 2) for i in range(12))  # 0.90 .. 1.12
 DEPTH_BANDS_M = ((0.0, 10.0), (10.0, 20.0), (20.0, float("inf")))
+# The LiDAR pixels split by monodepth2's auto-mask test at the LiDAR's own depth (--photo-automask): the
+# unwarped nearby image explains the pixel better than the warp does (it looks static to the camera).
+AUTOMASK_SPLIT = (", auto-mask keeps", ", auto-mask drops")
 
 
 def region_rows(sparse: np.ndarray) -> dict[str, slice]:
@@ -115,7 +119,8 @@ def lidar_scale_curves(sample: dict, scales: tuple[float, ...] = FINE_SCALES,
         sample: as ``sample_errors``.
     Returns:
         {band name: (len(scales) float64 sums of the per-pixel L1 error (0..255), n_points)} per LiDAR
-        depth band (metres); a band without points is left out.
+        depth band (metres), and per band + ``AUTOMASK_SPLIT`` suffix the same over the points the
+        auto-mask keeps / drops (unwarped error below the warp's at x1); an empty entry is left out.
     """
     import torch
 
@@ -130,11 +135,14 @@ def lidar_scale_curves(sample: dict, scales: tuple[float, ...] = FINE_SCALES,
         valid &= ok
     errors = torch.cat(errors, dim=1)[0].double()  # S x H x W
     depth, valid = sparse[0, 0], valid[0, 0]
+    static = (near - rgb).abs().mean(dim=1)[0].double() < errors[scales.index(1.0)]
     out = {}
     for band in bands:
         in_band = valid & (depth >= band[0]) & (depth < band[1])
-        if bool(in_band.any()):
-            out[band_name(band)] = (errors[:, in_band].sum(dim=1).numpy(), int(in_band.sum()))
+        for suffix, points in (("", in_band), (AUTOMASK_SPLIT[0], in_band & ~static),
+                               (AUTOMASK_SPLIT[1], in_band & static)):
+            if bool(points.any()):
+                out[band_name(band) + suffix] = (errors[:, points].sum(dim=1).numpy(), int(points.sum()))
     return out
 
 
@@ -155,8 +163,8 @@ def summarise_lidar_scales(per_sample: list[dict], scales: tuple[float, ...] = F
     ones = scales.index(1.0)
     lines = ["| LiDAR depth | points | optimum scale | error at x1 | error at the optimum's sample |",
              "| --- | --- | --- | --- | --- |"]
-    for band in DEPTH_BANDS_M:
-        name = band_name(band)
+    names = [band_name(band) + suffix for band in DEPTH_BANDS_M for suffix in ("", *AUTOMASK_SPLIT)]
+    for name in names:
         rows = [s[name] for s in per_sample if name in s]
         if not rows:
             continue

@@ -91,7 +91,8 @@ def plane_pair(lidar_depth: float):
 
 def test_the_lidar_scale_optimum_finds_a_lidar_that_reads_too_near():
     exact = photometric_signal.lidar_scale_curves(plane_pair(10.0))
-    assert list(exact) == ["10-20 m"]  # bands are [low, high)
+    assert list(exact) == ["10-20 m", "10-20 m, auto-mask keeps"]  # bands are [low, high); nothing looks static
+    assert exact["10-20 m"][1] == exact["10-20 m, auto-mask keeps"][1]
     table = photometric_signal.summarise_lidar_scales([exact])
     assert "| 10-20 m |" in table and "x1.000 |" in table
     near = photometric_signal.lidar_scale_curves(plane_pair(9.6))  # 4 % short: the optimum is x 10 / 9.6
@@ -100,3 +101,13 @@ def test_the_lidar_scale_optimum_finds_a_lidar_that_reads_too_near():
     assert optimum == pytest.approx(10 / 9.6, abs=0.01)
     assert photometric_signal.parabola_minimum((1.0, 1.1, 1.2), np.array([3.0, 2.0, 1.0])) == 1.2  # at an end
     assert photometric_signal.parabola_minimum((1.0, 1.1, 1.2), np.array([2.0, 1.0, 2.0])) == pytest.approx(1.1)
+
+
+def test_the_lidar_scale_table_splits_off_the_pixels_the_automask_drops():
+    pair = plane_pair(10.0)
+    pair["rgb_near"] = pair["rgb"].clone()  # nothing moved in the image: every pixel looks static
+    curves = photometric_signal.lidar_scale_curves(pair)
+    assert list(curves) == ["10-20 m", "10-20 m, auto-mask drops"]
+    assert curves["10-20 m"][1] == curves["10-20 m, auto-mask drops"][1] > 0
+    table = photometric_signal.summarise_lidar_scales([curves])
+    assert "| 10-20 m, auto-mask drops |" in table and "auto-mask keeps" not in table
