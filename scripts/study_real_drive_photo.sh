@@ -2,7 +2,7 @@
 # sparse vs sparse+photo on the real Udacity drive (README: "Does the photometric term earn its place?"),
 # recorded as a script.
 #
-#   bash scripts/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR]      (SEEDS="0 1 2" by default)
+#   bash scripts/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR] [SEED ...]      (seeds 0 1 2 by default)
 #
 # Data: the 40 real KITTI raw frames of ../shared/realdata/udacity_sfnd_kitti as a raw tree
 # (scripts/link_udacity_raw.sh); frames 36-39 are the val block, scored on their held-out LiDAR (10 % of
@@ -20,7 +20,8 @@ cd "$(dirname "$0")/.."
 REAL=${1:-../shared/realdata}
 WORK=${2:-results/real_drive_photo}
 PY=${PYTHON:-.venv/bin/python}
-SEEDS=${SEEDS:-"0 1 2"}
+SEEDS=${*:3}
+SEEDS=${SEEDS:-0 1 2}
 RAW="$WORK/raw"
 bash scripts/link_udacity_raw.sh "$REAL" "$RAW"
 mkdir -p "$WORK/runs"
