@@ -16,8 +16,9 @@ pixel at its fill depth beyond where it would be at infinity: only that part of 
 depth). A second table scales the LiDAR depths themselves by 0.90 .. 1.12 and gives, per LiDAR
 depth band, the scale the photometric error prefers at the LiDAR's own pixels: x1 means the two
 agree; anything else is a bias a photometric term teaches inside the LiDAR's view (poses, calibration,
-sensor timing); each band is also split by the auto-mask's test (``--photo-automask``) at the LiDAR depth:
-the pixels the unwarped frame explains better, which the auto-mask leaves out, and the rest. ``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
+sensor timing); each band is also split by the auto-mask's test (``--photo-automask``) at the LiDAR
+depth: the pixels the unwarped frame explains better, which the auto-mask leaves out, and the rest.
+``--checkpoint CKPT`` (repeatable) adds a column per network: the error of the warp with its
 prediction, which scores a model where no GT exists (above the LiDAR of a real drive); use
 ``--split val`` (frames it did not train on).
 
