@@ -479,12 +479,15 @@ class DepthCompletionLoss(nn.Module):
             poses.append(_require(batch, "pose2", mode + " with photo_min_reproj"))
             flags.append(batch.get("pose_valid2"))
         mask = None if target is None else (target <= 0)
-        if self.photo_region == "above-lidar":
-            above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above-lidar"))
+        region_above = self.photo_region == "above-lidar"
+        exempt_above = self.photometric.automask and self.photo_automask_region == "lidar-view"
+        above = None
+        if region_above or exempt_above:  # one band for both switches
+            above = rows_above_lidar(_require(batch, "d", mode + " with photo_region above-lidar or "
+                                              "photo_automask_region lidar-view"))
+        if region_above:
             mask = above if mask is None else mask & above
-        exempt = None
-        if self.photometric.automask and self.photo_automask_region == "lidar-view":
-            exempt = rows_above_lidar(_require(batch, "d", mode + " with photo_automask_region lidar-view"))
+        exempt = above if exempt_above else None
         return self.photometric(pred, _require(batch, "rgb", mode), nears, poses, _require(batch, "K", mode),
                                 mask=mask, pose_valid=flags, automask_exempt=exempt)
 

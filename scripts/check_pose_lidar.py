@@ -94,7 +94,6 @@ class DriveFrames:
     def depth(self, frame: int, image_hw: tuple[int, int]) -> np.ndarray:
         return project_velodyne(self.scan(frame), self.P_velo_to_img, image_hw)
 
-
     def pnp(self, estimator: PoseEstimator, cur: int, near: int) -> np.ndarray | None:
         """PnP ``T_{cur->near}`` (camera frame), None on failure; computed once per pair (windows overlap)."""
         if (cur, near) not in self._step_poses:
