@@ -37,7 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from inverse_warp import inverse_warp, scale_intrinsics_pooled
+from inverse_warp import inverse_warp, parallax_px, scale_intrinsics_pooled
 
 TRAIN_MODES = ("dense", "sparse", "photo", "sparse+photo", "dense+photo")
 SMOOTHNESS_KINDS = ("second", "edge1")
@@ -277,17 +277,26 @@ class PhotometricLoss(nn.Module):
       ``forward(automask_exempt=...)`` names pixels the auto-mask never drops (``DepthCompletionLoss``
       with ``photo_automask_region="lidar-view"``: the rows above the LiDAR, whose fill starts too near;
       there the unwarped frame always wins at first, so the auto-mask would keep the depth where it is).
+    * ``min_parallax_px``: a nearby frame counts at a pixel only where its translation moves that pixel
+      (at the predicted depth, ``inverse_warp.parallax_px``) by at least this many full-resolution
+      pixels (``min_parallax_px / s`` at scale ``s``). Where it moves less, the comparison hardly
+      depends on the depth, and a small error of the pose's rotation decides where its minimum lies:
+      in the far field of a slow forward drive the loss would move the depth by metres for nothing.
     """
 
     def __init__(self, scales: Sequence[int] = (2, 4, 8, 16, 32), use_ssim: bool = False,
-                 min_reproj: bool = False, automask: bool = False, mask_threshold: float = 0.5):
+                 min_reproj: bool = False, automask: bool = False, mask_threshold: float = 0.5,
+                 min_parallax_px: float = 0.0):
         super().__init__()
         scales = tuple(scales)
         if not scales or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in scales):
             raise ValueError(f"scales must be a non-empty sequence of integers >= 1, got {scales!r}")
         if not 0 <= mask_threshold < 1:
             raise ValueError(f"mask_threshold must be in [0, 1), got {mask_threshold}")
+        if not min_parallax_px >= 0:
+            raise ValueError(f"min_parallax_px must be >= 0 pixels, got {min_parallax_px}")
         self.scales = scales
+        self.min_parallax_px = float(min_parallax_px)
         self.use_ssim = use_ssim
         self.min_reproj = min_reproj
         self.automask = automask
@@ -331,18 +340,20 @@ class PhotometricLoss(nn.Module):
             K_s = torch.as_tensor(scale_intrinsics_pooled(K, s), dtype=dtype)
             error, valid = self._scale_error(_pool(pred, s, dtype), _pool(rgb, s, dtype),
                                              [_pool(n, s, dtype) for n in nears], [p.to(dtype) for p in poses],
-                                             flags, K_s, exempt)
+                                             flags, K_s, exempt, self.min_parallax_px / s)
             total = total + _masked_mean(error, valid & counted) / s
         return total
 
-    def _scale_error(self, pred, rgb, nears, poses, flags, K, exempt=None):
+    def _scale_error(self, pred, rgb, nears, poses, flags, K, exempt=None, min_parallax=0.0):
         """Per-pixel error ``N x 1 x h x w`` and its validity (bool) at one scale; ``exempt``: ``N x 1 x h x w``
-        bool pixels the auto-mask keeps, or None."""
+        bool pixels the auto-mask keeps, or None; ``min_parallax``: pixels of this scale."""
         errors, valids, identity = [], [], []
         for near, T, flag in zip(nears, poses, flags):
             warped, valid = inverse_warp(near, pred, T, K)
             if self.use_ssim:
                 valid = _erode(valid)
+            if min_parallax > 0:
+                valid = valid & (parallax_px(pred, T, K) >= min_parallax)
             errors.append(photometric_error(rgb, warped, self.use_ssim))
             valids.append(valid & flag)
             if self.automask:
@@ -416,7 +427,7 @@ class DepthCompletionLoss(nn.Module):
     with ``photo_min_reproj`` also ``rgb_near2``, ``pose2`` (and ``pose_valid2`` if present).
     Switches beyond the paper (off by default): ``photo_ssim``, ``photo_min_reproj``,
     ``photo_automask`` (see ``PhotometricLoss``; ``photo_automask_region="lidar-view"`` applies it only from
-    each sample's first LiDAR row down), ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``,
+    each sample's first LiDAR row down), ``photo_min_parallax`` (``PhotometricLoss.min_parallax_px``), ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``,
     uses ``batch["rgb"]``) instead of the paper's ``"second"``, and ``sparse_outlier_removal``
     (``remove_sparse_outliers`` applied to ``batch["d"]`` before the depth loss; the removed points
     then also count as "without LiDAR" for the photometric mask). A term whose weight is 0 is not
@@ -427,7 +438,8 @@ class DepthCompletionLoss(nn.Module):
                  photo_scales: Sequence[int] = (2, 4, 8, 16, 32), *, photo_ssim: bool = False,
                  photo_min_reproj: bool = False, photo_automask: bool = False, smooth: str = "second",
                  sparse_outlier_removal: bool = False, outlier_kernel: int = 7, outlier_threshold: float = 1.5,
-                 photo_mask_threshold: float = 0.5, photo_region: str = "all", photo_automask_region: str = "all"):
+                 photo_mask_threshold: float = 0.5, photo_region: str = "all", photo_automask_region: str = "all",
+                 photo_min_parallax: float = 0.0):
         super().__init__()
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; valid modes: {', '.join(TRAIN_MODES)}")
@@ -447,7 +459,8 @@ class DepthCompletionLoss(nn.Module):
         self.w_photo, self.w_smooth = w_photo, w_smooth
         self.depth_criterion = criteria[criterion]()
         self.photometric = PhotometricLoss(photo_scales, use_ssim=photo_ssim, min_reproj=photo_min_reproj,
-                                           automask=photo_automask, mask_threshold=photo_mask_threshold)
+                                           automask=photo_automask, mask_threshold=photo_mask_threshold,
+                                           min_parallax_px=photo_min_parallax)
         self.photo_region = photo_region
         self.photo_automask_region = photo_automask_region
         self.smooth_kind = smooth

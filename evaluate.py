@@ -1,6 +1,7 @@
 """Evaluation: devkit metrics of a network (and the classical baselines: nearest fill, IP-Basic) over a loader, per
-region (semi-dense GT, dense GT over the full frame, the top region without LiDAR), their tables,
-the saved predictions' file names, and the ``--evaluate`` job.
+region (semi-dense GT, dense GT over the full frame, the top region without LiDAR; on held-out LiDAR also
+its points in the camera's view and those the LiDAR sees through a nearer surface), their tables, the
+saved predictions' file names, and the ``--evaluate`` job.
 """
 from __future__ import annotations
 
@@ -36,16 +37,44 @@ def top_region_mask(gt: torch.Tensor) -> torch.Tensor:
     return mask[:, None, :, None].expand(n_batch, 1, height, width)
 
 
+SEE_THROUGH_KERNEL = 7  # pixels: KBNet's window (criteria.remove_sparse_outliers)
+SEE_THROUGH_METRES = 1.5  # farther than the window's nearest point by more than this: seen through
+
+
+def see_through_mask(sparse: torch.Tensor, heldout: torch.Tensor) -> torch.Tensor:
+    """Held-out LiDAR points that the LiDAR sees through a nearer surface (KBNet's rule on the whole scan).
+
+    The LiDAR sits apart from the camera, so near object edges it measures the background at pixels
+    where the camera sees the object: such a point is farther than the nearest point of its 7 x 7
+    window by more than 1.5 m. A completion that follows the image is scored metres off there.
+
+    Args:
+        sparse: N x 1 x H x W input LiDAR, metres (0 = none).
+        heldout: N x 1 x H x W held-out LiDAR (the scored points), metres (0 = none).
+    Returns:
+        N x 1 x H x W bool, True at the held-out points flagged by the rule.
+    """
+    from criteria import remove_sparse_outliers
+    scan = torch.where(heldout > 0, heldout, sparse)
+    kept = remove_sparse_outliers(scan, SEE_THROUGH_KERNEL, SEE_THROUGH_METRES)
+    return (heldout > 0) & (kept <= 0)
+
+
 class EvaluationAccumulator:
     """Devkit metrics (mean of per-image values) of one predictor, against the semi-dense GT and,
     on the synthetic set, against the dense GT over the full frame and over the top region.
 
     The prediction is scored as the devkit scores it once saved as a PNG (``metrics.as_devkit_scores``:
     1/256 m steps, at most 255.996 m, missing pixels filled by the devkit's rule), so these numbers
-    are the devkit's on the files ``--save-pred`` writes."""
+    are the devkit's on the files ``--save-pred`` writes.
 
-    def __init__(self):
+    ``split_see_through`` (held-out LiDAR as "gt", the input LiDAR as "d"): also score the held-out
+    points in the camera's view ("in_view") and those seen through a nearer surface ("see_through",
+    ``see_through_mask``) apart."""
+
+    def __init__(self, split_see_through: bool = False):
         self.parts = defaultdict(MetricAccumulator)
+        self.split_see_through = split_see_through
 
     def add(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> None:
         """pred: N x 1 x H x W metres; batch: with "gt" and optionally "gt_dense" (N x 1 x H x W)."""
@@ -53,6 +82,10 @@ class EvaluationAccumulator:
         gt = batch["gt"].cpu() if "gt" in batch else None
         if gt is not None:
             self.parts["gt"].add(pred, gt)
+            if self.split_see_through:
+                through = see_through_mask(batch["d"].cpu().float(), gt.float())
+                self.parts["in_view"].add(pred, gt, (gt > 0) & ~through)
+                self.parts["see_through"].add(pred, gt, through)
         if "gt_dense" in batch:
             dense = batch["gt_dense"].cpu()
             self.parts["dense"].add(pred, dense)
@@ -63,7 +96,8 @@ class EvaluationAccumulator:
         return {name: acc.mean() for name, acc in self.parts.items()}
 
 
-REGION_TITLES = {"gt": "semi-dense GT", "dense": "dense GT, full frame", "top": "dense GT, top region"}
+REGION_TITLES = {"gt": "semi-dense GT", "dense": "dense GT, full frame", "top": "dense GT, top region",
+                 "in_view": "held-out LiDAR in view", "see_through": "held-out LiDAR seen through"}
 
 
 def gt_title(gt_kind: str | None, holdout_fraction: float | None = None) -> str:
@@ -104,18 +138,19 @@ def prediction_file_names(dataset) -> dict[str, str]:
 def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device, *, amp_dtype=None,
                     channels_last: bool = False, baselines: bool = False, save_pred: Path | None = None,
                     file_names: Mapping[str, str] | None = None, with_metrics: bool = True,
-                    progress: bool = False) -> dict[str, dict]:
+                    progress: bool = False, split_see_through: bool = False) -> dict[str, dict]:
     """Run ``net`` (eval mode) over ``loader``; optionally save the predictions as uint16 PNGs.
 
+    ``split_see_through``: the "gt" of the batches is held-out LiDAR; also score its points in view and
+    seen through apart (``EvaluationAccumulator``).
     Returns:
         {"model": {region: metrics}, "nearest": {...}, "ip_basic": {...} (with ``baselines``)}; regions as
         REGION_TITLES.
     """
     from dataloaders.depth_io import write_depth_png
     from tqdm import tqdm
-    predictors = {"model": EvaluationAccumulator()}
-    if baselines:
-        predictors.update({name: EvaluationAccumulator() for name in BASELINES})
+    names = ["model", *(BASELINES if baselines else ())]
+    predictors = {name: EvaluationAccumulator(split_see_through) for name in names}
     net.eval()
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         pred = predict_batch(net, batch, device, amp_dtype, channels_last)
@@ -175,7 +210,8 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     results = evaluate_loader(net, loader, device, amp_dtype=amp_dtype, channels_last=args.channels_last,
                               baselines=args.baselines and not args.test, save_pred=save_pred,
                               file_names=prediction_file_names(dataset), with_metrics=not args.test,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress,
+                              split_see_through=dataset.gt_kind == "heldout_lidar")
     if args.test:
         print(f"KITTI submission ({len(dataset)} uint16 PNGs): {save_pred}")
         return 0

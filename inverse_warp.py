@@ -109,6 +109,39 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-3) -> tuple[t
     return pixels, z
 
 
+def parallax_px(depth: torch.Tensor, pose: torch.Tensor, K: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Image motion that the translation of ``pose`` causes at each pixel (its parallax), in pixels.
+
+    The rotation moves a pixel the same way whatever its depth; only the translation's share of
+    the motion, ``|project(R X + t) - project(R X)|``, depends on the depth, so it bounds what a
+    photometric comparison of the two frames can say about that depth (a depth error of 10 %
+    moves the warp by ~10 % of this).
+
+    Args:
+        depth: ``N x 1 x H x W`` metres of the current frame.
+        pose: ``N x 4 x 4`` ``T_{cur->near}``.
+        K: ``N x 3 x 3`` intrinsics of this image.
+        eps: minimum projected depth (metres); a point carried to ``z <= eps`` (and a pixel of depth
+            0) gets infinite parallax.
+    Returns:
+        ``N x 1 x H x W`` pixels (no gradient).
+    """
+    with torch.no_grad():
+        points = backproject(depth.detach(), K)
+        rotated = transform_points(points, _rotation_only(pose))
+        moved, z = project(transform_points(points, pose), K, eps)
+        turned, _ = project(rotated, K, eps)
+        motion = (moved - turned).norm(dim=1, keepdim=True)
+        return torch.where(z > eps, motion, torch.full_like(motion, float("inf")))
+
+
+def _rotation_only(pose: torch.Tensor) -> torch.Tensor:
+    """``N x 4 x 4`` pose with its translation set to 0."""
+    rotation = pose.clone()
+    rotation[:, :3, 3] = 0
+    return rotation
+
+
 def pixels_to_grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Normalise pixel coordinates for ``grid_sample(align_corners=True)``.
 

@@ -294,6 +294,10 @@ def _add_loss_options(group) -> None:
     group.add_argument("--photo-automask-region", default="all", choices=("all", "lidar-view"),
                        help="where --photo-automask drops pixels: all, or lidar-view (from each sample's first "
                             "LiDAR row down; the rows above, whose fill starts too near, always count)")
+    group.add_argument("--photo-min-parallax", type=float, default=0.0, metavar="PX",
+                       help="a nearby frame counts at a pixel only where its translation moves that pixel by at "
+                            "least PX full-resolution pixels at the predicted depth (0 = off; below that the "
+                            "comparison says little about the depth and much about the pose's error)")
     group.add_argument("--photo-region", default="all", choices=("all", "above-lidar"),
                        help="pixels the photometric term scores: all (the paper's: every pixel without a "
                             "depth target) or above-lidar (only the rows above each sample's first LiDAR row, "
@@ -542,6 +546,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
     if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
         raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
+    if not args.photo_min_parallax >= 0:
+        raise ValueError(f"--photo-min-parallax must be >= 0 pixels, got {args.photo_min_parallax}")
     if args.photo_automask_region != "all" and not args.photo_automask:
         raise ValueError(f"--photo-automask-region {args.photo_automask_region} needs --photo-automask")
     if args.sparsify is not None and not SPARSIFY_SPEC.match(args.sparsify):

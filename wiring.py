@@ -233,7 +233,8 @@ def build_criterion(args: Namespace):
                                photo_min_reproj=args.photo_min_reproj, photo_automask=args.photo_automask,
                                smooth=args.smooth, sparse_outlier_removal=args.sparse_outlier_removal,
                                photo_region=args.photo_region,
-                               photo_automask_region=args.photo_automask_region, **extra)
+                               photo_automask_region=args.photo_automask_region,
+                               photo_min_parallax=args.photo_min_parallax, **extra)
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device, channels_last: bool = False,

@@ -250,6 +250,27 @@ def test_automask_drops_static_pixels_only():
     assert masked.item() == pytest.approx(plain.item(), rel=0.1)
 
 
+def test_min_parallax_drops_frames_that_move_a_pixel_too_little():
+    # TX = 1 m moves a plane at z metres by FX / z px at full resolution (FX / z / s at scale s):
+    # 26.7 px at 12 m, 35.6 px at 9 m
+    batch = plane_batch()
+    far = depth_map(PLANE_Z * 1.2, requires_grad=True)
+    plain = photo(PhotometricLoss(), batch, far)
+    assert plain.item() > 1.0
+    kept = photo(PhotometricLoss(min_parallax_px=26.0), batch, far)
+    assert kept.item() == pytest.approx(plain.item(), rel=1e-12)  # at every scale
+    dropped = photo(PhotometricLoss(min_parallax_px=27.0), batch, far)
+    dropped.backward()
+    assert dropped.item() == 0.0 and far.grad.abs().max().item() == 0.0
+    # the predicted depth decides: with the same threshold a nearer (also wrong) depth is scored
+    near = depth_map(PLANE_Z * 0.9)
+    assert photo(PhotometricLoss(min_parallax_px=27.0), batch, near).item() == pytest.approx(
+        photo(PhotometricLoss(), batch, near).item(), rel=1e-12)
+    assert photo(PhotometricLoss(), batch, near).item() > 1.0
+    with pytest.raises(ValueError, match="min_parallax_px"):
+        PhotometricLoss(min_parallax_px=-1.0)
+
+
 # --------------------------------------------------------------------------- sparse outliers
 
 def test_remove_sparse_outliers_drops_see_through_points():

@@ -374,3 +374,36 @@ def test_translation_parallax_is_the_median_image_motion_of_the_points():
     assert translation_parallax_px(depth, K, [0, 0, -2.0]) == pytest.approx(100 * 8 / 18 - 40)
     assert translation_parallax_px(depth, K, [0, 0, -15.0]) == float("inf")  # two of three carried behind the camera
     assert translation_parallax_px(np.zeros((3, 3)), K, [1.0, 0, 0]) == 0.0
+
+
+def test_parallax_px_is_the_translations_share_of_the_motion_per_pixel():
+    from inverse_warp import parallax_px
+    K = torch.tensor([[[100.0, 0, 0], [0, 100.0, 0], [0, 0, 1]]], dtype=DT)
+    depth = torch.zeros(1, 1, 1, 60, dtype=DT)
+    depth[0, 0, 0, 0], depth[0, 0, 0, 50], depth[0, 0, 0, 40] = 10.0, 10.0, 20.0
+    forward = torch.eye(4, dtype=DT)[None].clone()
+    forward[0, 2, 3] = -2.0  # towards the scene by 2 m, as in the median test above
+    motion = parallax_px(depth, forward, K)[0, 0, 0]
+    assert motion[0].item() == pytest.approx(0.0, abs=1e-9)  # the principal point: on the epipole
+    assert motion[50].item() == pytest.approx(12.5) and motion[40].item() == pytest.approx(100 * 8 / 18 - 40)
+    # A rotation moves pixels whatever their depth: it adds no parallax, with or without a translation.
+    turn = torch.tensor(rotation(0.0, 0.1, 0.0), dtype=DT)
+    turned = forward.clone()
+    turned[0, :3, :3] = turn
+    rotation_only = torch.eye(4, dtype=DT)[None].clone()
+    rotation_only[0, :3, :3] = turn
+    at_points = parallax_px(depth, rotation_only, K)[depth > 0]
+    assert at_points.abs().max().item() == pytest.approx(0.0, abs=1e-9)
+    assert parallax_px(depth, rotation_only, K)[0, 0, 0, 1].item() == float("inf")  # no depth: no point
+    lateral = torch.eye(4, dtype=DT)[None].clone()
+    lateral[0, 0, 3] = 1.0
+    assert parallax_px(depth, lateral, K)[0, 0, 0, 50].item() == pytest.approx(10.0)  # f t / z
+    assert parallax_px(depth * 2, lateral, K)[0, 0, 0, 50].item() == pytest.approx(5.0)  # twice as far: half
+    behind = forward.clone()
+    behind[0, 2, 3] = -15.0  # carries the 10 m points behind the camera
+    assert parallax_px(depth, behind, K)[0, 0, 0, 50].item() == float("inf")
+    X = np.array([8.0, 0.0, 20.0])  # the pixel u = 40 at 20 m
+    RX = rotation(0.0, 0.1, 0.0) @ X
+    moved, kept = RX + np.array([0.0, 0.0, -2.0]), RX
+    expected = 100 * np.hypot(*(moved[:2] / moved[2] - kept[:2] / kept[2]))
+    assert parallax_px(depth, turned, K)[0, 0, 0, 40].item() == pytest.approx(expected)

@@ -396,6 +396,33 @@ def test_top_region_mask_is_above_the_first_gt_row():
     assert mask[0, 0, :, 0].tolist() == [True, True, True, False, False]
     assert not mask[1].any() and not mask[2].any()
 
+def test_see_through_points_are_held_out_points_behind_a_nearer_one():
+    sparse = torch.zeros(1, 1, 9, 9)
+    sparse[0, 0, 4, 2] = 5.0  # a near surface
+    heldout = torch.zeros(1, 1, 9, 9)
+    heldout[0, 0, 4, 4] = 30.0  # 2 px from it, 25 m behind: seen through
+    heldout[0, 0, 4, 8] = 30.0  # 6 px away: outside the 7 x 7 window, in view
+    heldout[0, 0, 6, 2] = 6.0  # behind it by 1 m only: in view
+    mask = evaluate.see_through_mask(sparse, heldout)
+    assert mask.nonzero().tolist() == [[0, 0, 4, 4]]
+    # the held-out points themselves count as the nearer surface too
+    assert evaluate.see_through_mask(torch.zeros_like(sparse), heldout).nonzero().tolist() == [[0, 0, 4, 4]]
+
+
+def test_held_out_lidar_is_also_scored_in_view_and_seen_through():
+    sparse = torch.zeros(1, 1, 9, 9)
+    sparse[0, 0, 4, 2] = 5.0
+    heldout = torch.zeros(1, 1, 9, 9)
+    heldout[0, 0, 4, 4], heldout[0, 0, 4, 8] = 30.0, 8.0
+    batch = {"d": sparse, "gt": heldout, "name": ["a"]}
+    results = evaluate.evaluate_loader(ConstantNet(6.0), [batch], torch.device("cpu"), split_see_through=True)
+    model = results["model"]
+    assert model["see_through"]["n_pixels"] == 1 and model["see_through"]["mae"] == pytest.approx(24000.0)
+    assert model["in_view"]["n_pixels"] == 1 and model["in_view"]["mae"] == pytest.approx(2000.0)
+    assert model["gt"]["n_pixels"] == 2 and model["gt"]["mae"] == pytest.approx(13000.0)
+    assert set(evaluate.evaluate_loader(ConstantNet(6.0), [batch], torch.device("cpu"))["model"]) == {"gt"}
+
+
 
 def test_save_pred_png_round_trip(tmp_path):
     prediction = torch.tensor([[[[0.9, 12.3456], [80.0, 255.9]]]])
