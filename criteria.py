@@ -280,8 +280,9 @@ class PhotometricLoss(nn.Module):
     * ``min_parallax_px``: a nearby frame counts at a pixel only where its translation moves that pixel
       (at the predicted depth, ``inverse_warp.parallax_px``) by at least this many full-resolution
       pixels (``min_parallax_px / s`` at scale ``s``). Where it moves less, the comparison hardly
-      depends on the depth, and a small error of the pose's rotation decides where its minimum lies:
-      in the far field of a slow forward drive the loss would move the depth by metres for nothing.
+      depends on the depth (a 10 % depth error moves the warp by a tenth of the parallax), so the
+      pose's error rather than the depth sets where its minimum lies (the far field and the
+      pixels near the focus of expansion of a slow forward drive).
     """
 
     def __init__(self, scales: Sequence[int] = (2, 4, 8, 16, 32), use_ssim: bool = False,
@@ -427,8 +428,9 @@ class DepthCompletionLoss(nn.Module):
     with ``photo_min_reproj`` also ``rgb_near2``, ``pose2`` (and ``pose_valid2`` if present).
     Switches beyond the paper (off by default): ``photo_ssim``, ``photo_min_reproj``,
     ``photo_automask`` (see ``PhotometricLoss``; ``photo_automask_region="lidar-view"`` applies it only from
-    each sample's first LiDAR row down), ``photo_min_parallax`` (``PhotometricLoss.min_parallax_px``), ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``,
-    uses ``batch["rgb"]``) instead of the paper's ``"second"``, and ``sparse_outlier_removal``
+    each sample's first LiDAR row down), ``photo_min_parallax`` (``PhotometricLoss.min_parallax_px``),
+    ``smooth="edge1"`` (``EdgeAwareSmoothnessLoss``, uses ``batch["rgb"]``) instead of the paper's
+    ``"second"``, and ``sparse_outlier_removal``
     (``remove_sparse_outliers`` applied to ``batch["d"]`` before the depth loss; the removed points
     then also count as "without LiDAR" for the photometric mask). A term whose weight is 0 is not
     computed.

@@ -132,7 +132,7 @@ def parallax_px(depth: torch.Tensor, pose: torch.Tensor, K: torch.Tensor, eps: f
         moved, z = project(transform_points(points, pose), K, eps)
         turned, _ = project(rotated, K, eps)
         motion = (moved - turned).norm(dim=1, keepdim=True)
-        return torch.where(z > eps, motion, torch.full_like(motion, float("inf")))
+        return torch.where((depth > 0) & (z > eps), motion, torch.full_like(motion, float("inf")))
 
 
 def _rotation_only(pose: torch.Tensor) -> torch.Tensor:

@@ -9,12 +9,14 @@
 # each scan, never an input). No ground truth anywhere. Every run: ResNet-18 width 16, rgbd, refining the
 # IP-Basic fill (--scaffold ipbasic), 5 epochs of the 33 training frames (~45 steps), berHu, a fifth of the
 # input points hidden, weight average; full 375 x 1242 frames (the band above the LiDAR included).
-# Runs per seed (~6.5-9 min each on the 2-core machine):
-#   sparse       -m sparse
-#   photo        -m sparse+photo --w-photo 10 --photo-ssim
-#   photo_masks  the same + --photo-min-reproj --photo-automask (frames t-k and t+k, per-pixel minimum;
-#                pixels the unwarped frame explains better are left out)
-# Prints per run: held-out RMSE / MAE (mm) and the photometric error above the LiDAR on the val frames.
+# Runs per seed (~3.5-9 min each on the 2-core machine):
+#   sparse          -m sparse
+#   photo           -m sparse+photo --w-photo 10 --photo-ssim
+#   photo_masks     the same + --photo-min-reproj --photo-automask (frames t-k and t+k, per-pixel minimum;
+#                   pixels the unwarped frame explains better are left out)
+#   photo_parallax  the same + --photo-min-parallax 2 (a frame counts only where it moves the pixel by >= 2 px)
+# Prints per run: held-out RMSE / MAE (mm), all points and those in the camera's view, and the photometric
+# error above the LiDAR on the val frames.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REAL=${1:-../shared/realdata}
@@ -41,19 +43,26 @@ for seed in $SEEDS; do
   run "sparse_s$seed" -m sparse --seed "$seed"
   run "photo_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --seed "$seed"
   run "photo_masks_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask --seed "$seed"
+  run "photo_parallax_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask \
+    --photo-min-parallax 2 --seed "$seed"
   checkpoints+=(--checkpoint "$WORK/runs/sparse_s$seed/last.pth" --checkpoint "$WORK/runs/photo_s$seed/last.pth"
-                --checkpoint "$WORK/runs/photo_masks_s$seed/last.pth")
+                --checkpoint "$WORK/runs/photo_masks_s$seed/last.pth"
+                --checkpoint "$WORK/runs/photo_parallax_s$seed/last.pth")
 done
 
-echo "held-out LiDAR of the val frames (RMSE / MAE mm):"
+echo "held-out LiDAR of the val frames (RMSE / MAE mm; all points, and those in the camera's view):"
 "$PY" - "$WORK"/runs/*/eval_val.json <<'EOF'
 import json, sys
 from pathlib import Path
 for path in sys.argv[1:]:
     results = json.loads(Path(path).read_text())["results"]
-    model, fill = results["model"]["gt"], results["ip_basic"]["gt"]
-    print(f"{Path(path).parent.name:16s} model {model['rmse']:6.0f} / {model['mae']:4.0f}   "
-          f"IP-Basic {fill['rmse']:6.0f} / {fill['mae']:4.0f}")
+    row = [f"{Path(path).parent.name:20s}"]
+    for region in ("gt", "in_view"):
+        model, fill = results["model"].get(region), results["ip_basic"].get(region)
+        if model is not None:  # in_view: evaluations since the split was added
+            row.append(f"{region:7s} model {model['rmse']:6.0f} / {model['mae']:4.0f}  "
+                       f"IP-Basic {fill['rmse']:6.0f} / {fill['mae']:4.0f}")
+    print("   ".join(row))
 EOF
 echo "photometric error above the LiDAR on the val frames (columns folder/last; 'fill x1' = IP-Basic):"
 "$PY" scripts/photometric_signal.py --data-folder "$RAW" --data-layout kitti_raw --split val "${checkpoints[@]}"

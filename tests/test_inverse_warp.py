@@ -402,6 +402,9 @@ def test_parallax_px_is_the_translations_share_of_the_motion_per_pixel():
     behind = forward.clone()
     behind[0, 2, 3] = -15.0  # carries the 10 m points behind the camera
     assert parallax_px(depth, behind, K)[0, 0, 0, 50].item() == float("inf")
+    backwards = lateral.clone()
+    backwards[0, 2, 3] = 0.5  # the camera's origin lands 0.5 m ahead of the nearby camera: still no point
+    assert parallax_px(depth, backwards, K)[0, 0, 0, 1].item() == float("inf")
     X = np.array([8.0, 0.0, 20.0])  # the pixel u = 40 at 20 m
     RX = rotation(0.0, 0.1, 0.0) @ X
     moved, kept = RX + np.array([0.0, 0.0, -2.0]), RX
