@@ -37,10 +37,6 @@ def top_region_mask(gt: torch.Tensor) -> torch.Tensor:
     return mask[:, None, :, None].expand(n_batch, 1, height, width)
 
 
-SEE_THROUGH_KERNEL = 7  # pixels: KBNet's window (criteria.remove_sparse_outliers)
-SEE_THROUGH_METRES = 1.5  # farther than the window's nearest point by more than this: seen through
-
-
 def see_through_mask(sparse: torch.Tensor, heldout: torch.Tensor) -> torch.Tensor:
     """Held-out LiDAR points that the LiDAR sees through a nearer surface (KBNet's rule on the whole scan).
 
@@ -56,7 +52,7 @@ def see_through_mask(sparse: torch.Tensor, heldout: torch.Tensor) -> torch.Tenso
     """
     from criteria import remove_sparse_outliers
     scan = torch.where(heldout > 0, heldout, sparse)
-    kept = remove_sparse_outliers(scan, SEE_THROUGH_KERNEL, SEE_THROUGH_METRES)
+    kept = remove_sparse_outliers(scan)  # its defaults are KBNet's: 7 x 7 window, 1.5 m
     return (heldout > 0) & (kept <= 0)
 
 
@@ -68,22 +64,20 @@ class EvaluationAccumulator:
     1/256 m steps, at most 255.996 m, missing pixels filled by the devkit's rule), so these numbers
     are the devkit's on the files ``--save-pred`` writes.
 
-    ``split_see_through`` (held-out LiDAR as "gt", the input LiDAR as "d"): also score the held-out
-    points in the camera's view ("in_view") and those seen through a nearer surface ("see_through",
-    ``see_through_mask``) apart."""
+    A batch with "see_through" (N x 1 x H x W bool, ``see_through_mask`` of its held-out LiDAR "gt") also
+    scores the held-out points in the camera's view ("in_view") and those seen through ("see_through") apart."""
 
-    def __init__(self, split_see_through: bool = False):
+    def __init__(self):
         self.parts = defaultdict(MetricAccumulator)
-        self.split_see_through = split_see_through
 
     def add(self, pred: torch.Tensor, batch: Mapping[str, Any]) -> None:
-        """pred: N x 1 x H x W metres; batch: with "gt" and optionally "gt_dense" (N x 1 x H x W)."""
+        """pred: N x 1 x H x W metres; batch: with "gt" and optionally "gt_dense", "see_through" (N x 1 x H x W)."""
         pred = as_devkit_scores(pred.detach().float().cpu())
         gt = batch["gt"].cpu() if "gt" in batch else None
         if gt is not None:
             self.parts["gt"].add(pred, gt)
-            if self.split_see_through:
-                through = see_through_mask(batch["d"].cpu().float(), gt.float())
+            if "see_through" in batch:
+                through = batch["see_through"]
                 self.parts["in_view"].add(pred, gt, (gt > 0) & ~through)
                 self.parts["see_through"].add(pred, gt, through)
         if "gt_dense" in batch:
@@ -142,19 +136,22 @@ def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device
     """Run ``net`` (eval mode) over ``loader``; optionally save the predictions as uint16 PNGs.
 
     ``split_see_through``: the "gt" of the batches is held-out LiDAR; also score its points in view and
-    seen through apart (``EvaluationAccumulator``).
+    seen through apart (``see_through_mask``, once per batch for every predictor).
     Returns:
         {"model": {region: metrics}, "nearest": {...}, "ip_basic": {...} (with ``baselines``)}; regions as
         REGION_TITLES.
     """
     from dataloaders.depth_io import write_depth_png
     from tqdm import tqdm
-    names = ["model", *(BASELINES if baselines else ())]
-    predictors = {name: EvaluationAccumulator(split_see_through) for name in names}
+    predictors = {"model": EvaluationAccumulator()}
+    if baselines:
+        predictors.update({name: EvaluationAccumulator() for name in BASELINES})
     net.eval()
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         pred = predict_batch(net, batch, device, amp_dtype, channels_last)
         if with_metrics:
+            if split_see_through:
+                batch = {**batch, "see_through": see_through_mask(batch["d"].cpu().float(), batch["gt"].cpu().float())}
             predictors["model"].add(pred, batch)
             if baselines:
                 for name in BASELINES:

@@ -71,7 +71,7 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES,
     import torch
 
     from baselines import ip_basic_fill
-    from inverse_warp import backproject, inverse_warp, project, transform_points
+    from inverse_warp import inverse_warp, parallax_px
     sparse = sample["d"][0].numpy()
     fill = torch.from_numpy(ip_basic_fill(sparse))[None, None]
     rgb, near = sample["rgb"][None].float(), sample["rgb_near"][None].float()
@@ -87,9 +87,7 @@ def sample_errors(sample: dict, scales: tuple[float, ...] = SCALES,
         errors[name] = (warped - rgb).abs().mean(dim=1, keepdim=True)
         valid &= ok
     errors["nowarp"] = (near - rgb).abs().mean(dim=1, keepdim=True)
-    at_fill, _ = project(transform_points(backproject(fill, K), pose), K)
-    at_infinity, _ = project(transform_points(backproject(fill * 1e4, K), pose), K)
-    parallax = (at_fill - at_infinity).norm(dim=1, keepdim=True)
+    parallax = parallax_px(fill, pose, K)
     out = {}
     for region, rows in region_rows(sparse).items():
         mask = valid[..., rows, :]
