@@ -37,6 +37,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import Dataset, DistributedSampler
 
+from dataloaders.depth_io import create_temp_beside
+
 
 CHECKPOINT_FORMAT = "sparse2dense-checkpoint-v1"
 
@@ -75,7 +77,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[io.BufferedWriter], N
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        fd, tmp = create_temp_beside(path)
         with open(fd, "wb") as handle:
             write(handle)
             handle.flush()

@@ -114,6 +114,17 @@ def unique_temp_path(path: Path, suffix: str) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}{suffix}")
 
 
+def create_temp_beside(path: Path, suffix: str = ".tmp") -> tuple[int, Path]:
+    """Create a new temporary file next to ``path`` (``unique_temp_path``'s name) for writing.
+
+    Returns (file descriptor, its path). Its permissions are 0666 less the umask, as for any file the
+    user writes: ``tempfile.mkstemp`` makes 0600 files, and the rename onto ``path`` would leave
+    results, checkpoints and shared caches unreadable by the user's group.
+    """
+    tmp = unique_temp_path(Path(path), suffix)
+    return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
+
+
 def _atomic_imwrite(path: Path, image: np.ndarray) -> None:
     """cv2.imwrite to a unique temporary file, then rename onto ``path`` (concurrent writers never meet)."""
     tmp = unique_temp_path(path, ".tmp" + path.suffix)

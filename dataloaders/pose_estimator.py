@@ -34,13 +34,14 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from dataloaders.depth_io import create_temp_beside
 
 METHODS = ("sift", "orb")
 SETTING_NAMES = ("method", "ratio", "min_inliers", "min_matches", "ransac_px", "max_translation", "max_rotation_deg",
@@ -480,7 +481,7 @@ class PoseCache:
         entry = {"T": np.asarray(result.T, dtype=np.float64).reshape(16).tolist(),
                  "success": bool(result.success), "n_matches": int(result.n_matches),
                  "n_inliers": int(result.n_inliers), "reason": str(result.reason)}
-        fd, tmp_name = tempfile.mkstemp(dir=self.cache_dir, prefix=f".{key}.", suffix=".tmp")
+        fd, tmp_name = create_temp_beside(path)
         try:
             with os.fdopen(fd, "w") as handle:
                 json.dump(entry, handle)

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from dataloaders.depth_io import create_temp_beside
 from dataloaders.pose_estimator import PoseResult
 
 TABLE_FORMAT = "sparse2dense pose table"
@@ -151,7 +151,7 @@ class PoseTableWriter:
 
     def _rewrite(self, rows: list[dict]) -> None:
         """The file as the header and ``rows``, atomically (temporary file + rename)."""
-        fd, tmp_name = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        fd, tmp_name = create_temp_beside(self.path)
         try:
             with os.fdopen(fd, "w") as handle:
                 handle.write(json.dumps(self.header, sort_keys=True) + "\n")

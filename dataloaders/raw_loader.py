@@ -53,7 +53,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 import warnings
 import zlib
 from dataclasses import dataclass
@@ -66,8 +65,8 @@ import torch
 
 from dataloaders import transforms as T
 from dataloaders.calibration import read_intrinsics, velo_to_image
-from dataloaders.depth_io import (DEPTH_SCALE, depth_to_uint16, read_depth_png, read_intrinsics_txt, read_rgb,
-                                  write_depth_png, write_intrinsics_txt)
+from dataloaders.depth_io import (DEPTH_SCALE, create_temp_beside, depth_to_uint16, read_depth_png, read_intrinsics_txt,
+                                  read_rgb, write_depth_png, write_intrinsics_txt)
 from dataloaders.kitti_loader import (FrameDataset, LoaderConfig, SampleRecord, check_sizes_agree, drive_date,
                                       evenly_spaced, frame_number, png_stems)
 from dataloaders.velodyne import DEFAULT_MIN_DEPTH_M, load_velodyne_bin, project_velodyne
@@ -415,7 +414,7 @@ def write_depth_png_atomic(path: Path, depth: np.ndarray) -> np.ndarray:
     if not ok:
         raise OSError(f"cannot encode depth PNG for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+    fd, tmp_name = create_temp_beside(path)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(encoded.tobytes())

@@ -12,7 +12,6 @@ import re
 import shutil
 import signal
 import socket
-import tempfile
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -409,7 +408,10 @@ def ensure_synthetic_dataset(cache_dir: str | os.PathLike, config: SyntheticConf
         return final
     if final.exists():  # left by an incompatible or foreign run: regenerate
         shutil.rmtree(final)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{_host_tag()}.{os.getpid()}.", dir=cache))
+    # os.mkdir with 0777 less the umask: tempfile.mkdtemp makes it 0700, and the rename would keep a
+    # shared --cache-dir unreadable by the user's group.
+    tmp = cache / f".{final.name}.{_host_tag()}.{os.getpid()}.{os.urandom(4).hex()}"
+    os.mkdir(tmp, 0o777)
     try:
         with _sigterm_exits():
             generate_dataset(tmp, config, progress=progress)
