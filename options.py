@@ -27,6 +27,8 @@ COLORMAPS = ("turbo", "jet", "magma", "inferno", "plasma", "viridis")
 SPARSIFY_SPEC = re.compile(r"^(beams|uniform|uniform_match_beams):[1-9][0-9]*$")
 # dataloaders.factory.LAYOUTS, duplicated so that --help needs no torch import.
 DATA_LAYOUTS = ("kitti", "kitti_raw", "folder")
+# a bare --predict: trained on the KITTI-scale synthetic world only, the best of the shipped two on real frames
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "synthetic_kitti_scale_d_select.pth"
 # Self-supervised loss switches of each --loss-preset (criteria.DepthCompletionLoss keywords);
 # "ours" is the setting docs/loss_study.md measured best on the synthetic benchmark (SSIM + L1 alone
 # beat every other switch and the combinations tried).
@@ -54,6 +56,8 @@ examples:
   # your own data: dense depth PNG, colour PNG and a coloured point cloud
   python main.py --predict results/RUN/best.pth --rgb img.png --sparse lidar.png \\
       --intrinsics K.txt --out out/
+  # the same with the shipped checkpoint (LiDAR only; the image colours the point cloud)
+  python main.py --predict --rgb img.png --sparse lidar.png --intrinsics calib_cam_to_cam.txt --out out/
 """
 
 
@@ -352,8 +356,10 @@ def _add_eval_options(group) -> None:
                             "neighbour and IP-Basic)")
     group.add_argument("--eval-out", type=Path, default=None,
                        help="with --evaluate: folder for metrics JSON/markdown (default: the checkpoint's)")
-    group.add_argument("--predict", type=Path, default=None, metavar="CKPT",
-                       help="complete your own data (--rgb, --sparse, --intrinsics, --out) and exit")
+    group.add_argument("--predict", type=Path, nargs="?", const=SHIPPED_CHECKPOINT, default=None, metavar="CKPT",
+                       help="complete your own data (--rgb, --sparse, --intrinsics, --out) and exit; without "
+                            "CKPT the shipped checkpoints/synthetic_kitti_scale_d_select.pth (LiDAR only, the "
+                            "project's best on real KITTI frames)")
     group.add_argument("--rgb", type=Path, default=None, help="with --predict: image file or folder")
     group.add_argument("--sparse", type=Path, default=None,
                        help="with --predict: sparse depth PNG (uint16, metres x 256) or folder")

@@ -492,6 +492,22 @@ def test_predict_intrinsics_sources(tmp_path):
         predict.read_predict_intrinsics(folder, "frame8", "image_02")
 
 
+def test_bare_predict_uses_the_shipped_checkpoint(tmp_path, capsys):
+    """--predict without CKPT: the shipped LiDAR-only checkpoint, whatever the working folder."""
+    assert options.SHIPPED_CHECKPOINT.is_file()
+    args = options.parse_args(["--predict", "--sparse", "x.png", "--out", "out"])
+    assert args.predict == options.SHIPPED_CHECKPOINT
+    sparse = np.zeros((24, 40), np.float32)
+    sparse[::4, ::3] = 12.0
+    write_depth_png(tmp_path / "a_lidar.png", sparse)
+    assert main.main(["--predict", "--sparse", str(tmp_path / "a_lidar.png"), "--out", str(tmp_path / "out"),
+                      "--cpu"]) == 0
+    depth = read_depth_png(tmp_path / "out" / "a_lidar_depth.png")
+    assert depth.shape == (24, 40) and np.all(np.abs(depth - 12.0) < 0.5)  # a plane stays a plane
+    assert main.main(["--predict", "--out", str(tmp_path / "out")]) == 2
+    assert "takes input 'd': give --sparse" in capsys.readouterr().err
+
+
 def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
     net = DepthCompletionNet("rgbd", 18, width=8)
     ckpt = tmp_path / "net.pth"
