@@ -217,13 +217,21 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     record = {"checkpoint": str(args.evaluate), "split": split, "data_folder": str(data_folder),
               "data_layout": args.data_layout, "gt_kind": dataset.gt_kind, "n_samples": len(dataset),
               "image_size": size, "results": results}
-    helper.write_json(out_dir / f"eval_{split}.json", record)
-    helper.atomic_write_text(out_dir / f"eval_{split}.md", f"# {args.evaluate} on {split}, {size}\n\n"
+    stem = eval_file_stem(args.evaluate, split)
+    helper.write_json(out_dir / f"{stem}.json", record)
+    helper.atomic_write_text(out_dir / f"{stem}.md", f"# {args.evaluate} on {split}, {size}\n\n"
                              f"{results_table(results, markdown=True, titles=titles)}\n")
-    print(f"metrics written to {out_dir / f'eval_{split}.json'} and .md")
+    print(f"metrics written to {out_dir / stem}.json and .md")
     if save_pred is not None:
         print(f"predictions: {save_pred}")
     return 0
+
+
+def eval_file_stem(checkpoint: str | Path, split: str) -> str:
+    """Name of the metrics files of ``checkpoint`` on ``split``: ``eval_<checkpoint stem>_<split>``
+    (e.g. eval_best_select), so that evaluating best.pth and last.pth, or two checkpoints of one
+    folder, never overwrites the other's."""
+    return f"eval_{Path(checkpoint).stem}_{split}"
 
 
 def evaluated_size(dataset) -> str:

@@ -277,7 +277,7 @@ class Runner:
             raise RuntimeError(f"evaluation of {name} failed (main.py exit code {rc})")
         eval_s = time.perf_counter() - start
         split = "select" if val == "select" else "val"
-        record = read_json(run_dir / "eval" / f"eval_{split}.json")
+        record = read_json(run_dir / "eval" / f"eval_last_{split}.json")
         result = {"name": name, "train_argv": train_argv, "eval_argv": eval_argv,
                   "wall_s": {"train": round(train_s, 1), "eval": round(eval_s, 1)},
                   "n_samples": record["n_samples"], "results": record["results"]["model"]}

@@ -187,7 +187,7 @@ def run_nearest(dataset: str, args: argparse.Namespace) -> dict:
         print("python main.py " + " ".join(argv))
         return {}
     run_main(argv, args.result_dir / "logs" / f"{dataset}__evaluate.log")
-    results = json.loads((run_dir / "eval_select.json").read_text())["results"]
+    results = json.loads((run_dir / "eval_last_select.json").read_text())["results"]
     record = {"dataset": dataset, "variant": "nearest", "argv": argv,
               "metrics": _flatten(results["nearest"]), "paper_reevaluated": _flatten(results["model"])}
     result_path.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")

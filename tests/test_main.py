@@ -280,10 +280,15 @@ def _check_evaluation(run: Path, tmp_path: Path, capsys) -> None:
     assert rc == 0
     out = capsys.readouterr().out
     assert "model (semi-dense GT)" in out and "nearest (dense GT, full frame)" in out
-    record = json.loads((run / "eval_select.json").read_text())
+    record = json.loads((run / "eval_best_select.json").read_text())
     assert set(record["results"]) == {"model", "nearest", "ip_basic"}
     assert {"gt", "dense", "top"} <= set(record["results"]["model"])
-    assert (run / "eval_select.md").read_text().count("|") > 20
+    assert (run / "eval_best_select.md").read_text().count("|") > 20
+    before = (run / "eval_best_select.json").read_text()
+    assert main.main(["--evaluate", str(run / "last.pth"), "-w", "0", "--no-progress", "--cpu"]) == 0
+    assert "eval_last_select.json" in capsys.readouterr().out
+    assert json.loads((run / "eval_last_select.json").read_text())["checkpoint"] == str(run / "last.pth")
+    assert (run / "eval_best_select.json").read_text() == before  # best.pth's metrics kept
 
     net, _ = wiring.load_model(run / "best.pth", torch.device("cpu"))
     args = options.parse_args(["--data-folder", str(json.loads((run / "args.json").read_text())["data_folder"])])
@@ -567,16 +572,16 @@ def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
                                "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--crop", "32", "64",
                                "--no-tensorboard", "--run-name", "crop", "--final-eval")) == 0
     out = capsys.readouterr().out
-    record = json.loads((results / "crop" / "eval_select.json").read_text())
+    record = json.loads((results / "crop" / "eval_best_select.json").read_text())
     assert record["image_size"] == "32 x 64 pixels" and "devkit metrics on select, 32 x 64 pixels" in out
     evaluate_argv = ["--evaluate", str(results / "crop" / "best.pth"), "-w", "0", "--no-progress", "--cpu",
                      "--max-val-samples", "2"]
     assert main.main(evaluate_argv) == 0
-    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 64 pixels"
+    assert json.loads((results / "crop" / "eval_best_select.json").read_text())["image_size"] == "32 x 64 pixels"
     assert main.main(evaluate_argv + ["--crop", "32", "96"]) == 0  # given explicitly: wins
-    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 96 pixels"
+    assert json.loads((results / "crop" / "eval_best_select.json").read_text())["image_size"] == "32 x 96 pixels"
     assert main.main(evaluate_argv + ["--crop", "0", "0"]) == 0  # the loader's default: the whole 32 x 128 frame
-    assert json.loads((results / "crop" / "eval_select.json").read_text())["image_size"] == "32 x 128 pixels"
+    assert json.loads((results / "crop" / "eval_best_select.json").read_text())["image_size"] == "32 x 128 pixels"
     with pytest.raises(SystemExit):
         main.main(evaluate_argv + ["--crop", "0", "64"])
     assert "--crop sizes must be >= 1" in capsys.readouterr().err

@@ -91,7 +91,7 @@ def test_raw_drives_train_sparse_photo_and_validate_on_heldout_points(raw_root, 
     out = capsys.readouterr().out
     assert "model (held-out LiDAR (10 %))" in out and "nearest (held-out LiDAR (10 %))" in out
     assert "model (held-out LiDAR in view)" in out and "ip_basic (held-out LiDAR seen through)" in out
-    record = json.loads((run_dir / "eval_val.json").read_text())
+    record = json.loads((run_dir / "eval_best_val.json").read_text())
     assert record["data_layout"] == "kitti_raw" and record["gt_kind"] == "heldout_lidar"
     in_view, through = record["results"]["model"]["in_view"], record["results"]["model"]["see_through"]
     assert in_view["n_pixels"] + through["n_pixels"] == record["results"]["model"]["gt"]["n_pixels"]

@@ -152,7 +152,7 @@ def test_scaffold_run_evaluate_predict_and_fine_tune_from_its_weights(tiny_root,
     out = tmp_path / "eval"
     assert main.main(["--evaluate", str(best), "--baselines", "--save-pred", str(out / "pred"), "--eval-out",
                       str(out), "--no-progress", "--max-val-samples", "3", "--cpu"]) == 0
-    record = json.loads((out / "eval_select.json").read_text())
+    record = json.loads((out / "eval_best_select.json").read_text())
     assert {"model", "nearest", "ip_basic"} <= set(record["results"])
     assert len(list((out / "pred").iterdir())) == record["n_samples"] == 2
 
