@@ -154,9 +154,27 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path,
             message = message.replace(setting, flag)
         hint = "" if "--drives" in message else LAYOUT_HINTS[args.data_layout]  # a drive list is not a layout
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {message}{hint}") from None
+    if config.crop_hw is not None:
+        check_crop_fits(dataset, split)
     if config.train_crop_hw is not None and len(dataset):
         check_train_crop(config.train_crop_hw, dataset.input_depth(0).shape)
     return dataset
+
+
+def check_crop_fits(dataset, split: str) -> None:
+    """--crop must fit in the images of ``split``: InputError naming the first sample of a drive (camera)
+    whose image is smaller, before any training or evaluation (one sample read per drive and camera)."""
+    firsts = {}
+    for index, record in enumerate(dataset.samples):
+        firsts.setdefault((record.drive, record.camera), index)
+    for index in firsts.values():
+        try:
+            dataset.input_depth(index)
+        except ValueError as exc:
+            if "larger than the image" not in str(exc):
+                raise
+            raise InputError(f"--crop {dataset.config.crop_hw[0]} {dataset.config.crop_hw[1]}: {split} sample "
+                             f"{dataset.samples[index].sparse_path}: {exc}") from None
 
 
 def check_train_crop(train_crop_hw: tuple[int, int], crop_hw: tuple[int, ...]) -> None:

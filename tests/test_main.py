@@ -566,6 +566,15 @@ def test_data_setup_says_whether_it_generates_or_reuses(tmp_path, monkeypatch, c
     assert calls == [True, False]  # a progress bar only while generating
 
 
+def test_a_crop_larger_than_the_images_is_refused_before_training(tiny_root, tmp_path, capsys):
+    results = tmp_path / "results"
+    assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
+                               "--crop", "40", "64", "--no-tensorboard", "--run-name", "big")) == 2
+    err = capsys.readouterr().err
+    assert "--crop 40 64: select sample" in err and "larger than the image 32x128" in err
+    assert not (results / "big" / "last.pth").exists()
+
+
 def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
     results = tmp_path / "results"
     assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
