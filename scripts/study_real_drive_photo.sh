@@ -15,6 +15,8 @@
 #   photo_masks     the same + --photo-min-reproj --photo-automask (frames t-k and t+k, per-pixel minimum;
 #                   pixels the unwarped frame explains better are left out)
 #   photo_parallax  the same + --photo-min-parallax 2 (a frame counts only where it moves the pixel by >= 2 px)
+#   photo_window6   the same + --near-window 6 (the nearby frame drawn among t-6..t+6 instead of t-3..t+3:
+#                   twice the baseline on this slow drive; its first run computes the new pairs' poses, ~9 min)
 # Prints per run: held-out RMSE / MAE (mm), all points and those in the camera's view, and the photometric
 # error above the LiDAR on the val frames.
 set -euo pipefail
@@ -45,9 +47,12 @@ for seed in $SEEDS; do
   run "photo_masks_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask --seed "$seed"
   run "photo_parallax_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask \
     --photo-min-parallax 2 --seed "$seed"
+  run "photo_window6_s$seed" -m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask \
+    --photo-min-parallax 2 --near-window 6 --seed "$seed"
   checkpoints+=(--checkpoint "$WORK/runs/sparse_s$seed/last.pth" --checkpoint "$WORK/runs/photo_s$seed/last.pth"
                 --checkpoint "$WORK/runs/photo_masks_s$seed/last.pth"
-                --checkpoint "$WORK/runs/photo_parallax_s$seed/last.pth")
+                --checkpoint "$WORK/runs/photo_parallax_s$seed/last.pth"
+                --checkpoint "$WORK/runs/photo_window6_s$seed/last.pth")
 done
 
 echo "held-out LiDAR of the val frames (RMSE / MAE mm; all points, and those in the camera's view):"

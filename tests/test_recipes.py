@@ -69,11 +69,13 @@ def test_the_self_supervised_recipe_is_the_measured_one():
     assert args.final_eval and args.max_train_samples in (None, 0)
 
 
-def test_the_real_drive_study_runs_sparse_against_sparse_photo_with_and_without_the_masks():
+def test_the_real_drive_study_runs_sparse_against_sparse_photo_with_and_without_the_masks_and_windows():
     commands = main_commands((SCRIPTS_DIR / "study_real_drive_photo.sh").read_text())
     trainings = [options.parse_args(argv) for argv in commands if "--evaluate" not in argv]
-    modes = {(a.train_mode, a.photo_min_reproj, a.photo_automask, a.photo_min_parallax) for a in trainings}
-    assert modes == {("sparse", False, False, 0), ("sparse+photo", False, False, 0), ("sparse+photo", True, True, 0),
-                     ("sparse+photo", True, True, 2)}
+    modes = {(a.train_mode, a.photo_min_reproj, a.photo_automask, a.photo_min_parallax, a.near_window)
+             for a in trainings}
+    assert modes == {("sparse", False, False, 0, 3), ("sparse+photo", False, False, 0, 3),
+                     ("sparse+photo", True, True, 0, 3), ("sparse+photo", True, True, 2, 3),
+                     ("sparse+photo", True, True, 2, 6)}
     assert {(a.data_layout, a.scaffold, a.epochs, a.drop_input_points) for a in trainings} == \
         {("kitti_raw", "ipbasic", 5, 0.2)}
