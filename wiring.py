@@ -157,24 +157,33 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path,
     if config.crop_hw is not None:
         check_crop_fits(dataset, split)
     if config.train_crop_hw is not None and len(dataset):
-        check_train_crop(config.train_crop_hw, dataset.input_depth(0).shape)
+        try:
+            first_crop_hw = dataset.input_depth(0).shape
+        except (ValueError, OSError) as exc:  # the readers name the file
+            raise InputError(f"{split} sample {dataset.samples[0].name}: {exc}") from None
+        check_train_crop(config.train_crop_hw, first_crop_hw)
     return dataset
 
 
 def check_crop_fits(dataset, split: str) -> None:
-    """--crop must fit in the images of ``split``: InputError naming the first sample of a drive (camera)
-    whose image is smaller, before any training or evaluation (one sample read per drive and camera)."""
-    firsts = {}
-    for index, record in enumerate(dataset.samples):
-        firsts.setdefault((record.drive, record.camera), index)
-    for index in firsts.values():
+    """--crop must fit in the images of ``split``: InputError naming the first image of a drive (camera)
+    that is smaller, before any training or evaluation. Reads one image header per drive and camera
+    (every file of a sample has its image's size, or the sample is refused when loaded)."""
+    from PIL import Image
+    crop_h, crop_w = dataset.config.crop_hw
+    checked = set()
+    for record in dataset.samples:
+        if (record.drive, record.camera) in checked:
+            continue
+        checked.add((record.drive, record.camera))
         try:
-            dataset.input_depth(index)
-        except ValueError as exc:
-            if "larger than the image" not in str(exc):
-                raise
-            raise InputError(f"--crop {dataset.config.crop_hw[0]} {dataset.config.crop_hw[1]}: {split} sample "
-                             f"{dataset.samples[index].sparse_path}: {exc}") from None
+            with Image.open(record.rgb_path) as image:
+                width, height = image.size
+        except (OSError, ValueError) as exc:  # PIL.UnidentifiedImageError is an OSError
+            raise InputError(f"{record.rgb_path}: cannot read the image ({exc})") from None
+        if crop_h > height or crop_w > width:
+            raise InputError(f"--crop {crop_h} {crop_w}: the {split} image {record.rgb_path} is {height} x {width} "
+                             "pixels (H x W); the crop must fit in it")
 
 
 def check_train_crop(train_crop_hw: tuple[int, int], crop_hw: tuple[int, ...]) -> None:

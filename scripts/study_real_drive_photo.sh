@@ -32,7 +32,8 @@ mkdir -p "$WORK/runs"
 
 run() {  # name, main.py options of the mode...
   local name=$1; shift
-  [ -f "$WORK/runs/$name/eval_last_val.json" ] && return 0
+  # eval_val.json: a run scored before --evaluate named its files by the checkpoint
+  [ -f "$WORK/runs/$name/eval_last_val.json" ] || [ -f "$WORK/runs/$name/eval_val.json" ] && return 0
   "$PY" main.py --data-folder "$RAW" --data-layout kitti_raw -i rgbd -l 18 --width 16 --scaffold ipbasic \
     --lr 5e-4 --lr-step 8 -b 4 --epochs 5 -c berhu --drop-input-points 0.2 --ema-decay 0.99 --no-progress \
     --result-dir "$WORK/runs" --run-name "$name" "$@" > "$WORK/runs/$name.log" 2>&1
@@ -56,10 +57,12 @@ for seed in $SEEDS; do
 done
 
 echo "held-out LiDAR of the val frames (RMSE / MAE mm; all points, and those in the camera's view):"
-"$PY" - "$WORK"/runs/*/eval_last_val.json <<'EOF'
+"$PY" - "$WORK"/runs/*/eval_last_val.json "$WORK"/runs/*/eval_val.json <<'EOF'
 import json, sys
 from pathlib import Path
 for path in sys.argv[1:]:
+    if not Path(path).is_file():  # a pattern that matched nothing
+        continue
     results = json.loads(Path(path).read_text())["results"]
     row = [f"{Path(path).parent.name:20s}"]
     for region in ("gt", "in_view"):

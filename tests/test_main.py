@@ -571,7 +571,7 @@ def test_a_crop_larger_than_the_images_is_refused_before_training(tiny_root, tmp
     assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
                                "--crop", "40", "64", "--no-tensorboard", "--run-name", "big")) == 2
     err = capsys.readouterr().err
-    assert "--crop 40 64: select sample" in err and "larger than the image 32x128" in err
+    assert "--crop 40 64: the select image" in err and "is 32 x 128 pixels" in err
     assert not (results / "big" / "last.pth").exists()
 
 
