@@ -15,8 +15,8 @@ import torch
 import helper
 import options
 from metrics import METRIC_KEYS, MetricAccumulator, as_devkit_scores, format_metrics_table
-from wiring import (InputError, amp_settings, build_dataset, load_model, make_loader, predict_batch,
-                    resolve_data_folder)
+from wiring import (InputError, amp_settings, build_dataset, check_keep_lidar, load_model, make_loader,
+                    predict_batch, resolve_data_folder)
 
 # ============================================================================ evaluation core
 
@@ -107,9 +107,13 @@ BASELINES = ("nearest", "ip_basic")  # scaffold.py's fills, under their table na
 
 
 def baseline_fill(batch: Mapping[str, Any], name: str) -> torch.Tensor:
-    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds): N x 1 x H x W metres (CPU)."""
-    from scaffold import scaffold_fill
-    return scaffold_fill(batch["d"].cpu(), {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
+    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds; "ip_basic_kept": IP-Basic
+    with the LiDAR's depth at its pixels, ``scaffold.keep_lidar_depths``): N x 1 x H x W metres (CPU)."""
+    from scaffold import keep_lidar_depths, scaffold_fill
+    sparse = batch["d"].cpu()
+    if name == "ip_basic_kept":
+        return keep_lidar_depths(scaffold_fill(sparse, "ipbasic"), sparse.float())
+    return scaffold_fill(sparse, {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
 
 
 
@@ -132,8 +136,13 @@ def prediction_file_names(dataset) -> dict[str, str]:
 def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device, *, amp_dtype=None,
                     channels_last: bool = False, baselines: bool = False, save_pred: Path | None = None,
                     file_names: Mapping[str, str] | None = None, with_metrics: bool = True,
-                    progress: bool = False, split_see_through: bool = False) -> dict[str, dict]:
+                    progress: bool = False, split_see_through: bool = False,
+                    keep_lidar: bool = False) -> dict[str, dict]:
     """Run ``net`` (eval mode) over ``loader``; optionally save the predictions as uint16 PNGs.
+
+    ``keep_lidar``: the network's prediction takes the input LiDAR's depth at its pixels
+    (``scaffold.keep_lidar_depths``); the classical fills are scored as they are and, with ``baselines``,
+    IP-Basic with the LiDAR kept too ("ip_basic_kept": what the step alone gains).
 
     ``split_see_through``: the "gt" of the batches is held-out LiDAR; also score its points in view and
     seen through apart (``see_through_mask``, once per batch for every predictor).
@@ -144,18 +153,17 @@ def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device
     from dataloaders.depth_io import write_depth_png
     from tqdm import tqdm
     predictors = {"model": EvaluationAccumulator()}
-    if baselines:
-        predictors.update({name: EvaluationAccumulator() for name in BASELINES})
+    fills = (*BASELINES, *(["ip_basic_kept"] if keep_lidar else [])) if baselines else ()
+    predictors.update({name: EvaluationAccumulator() for name in fills})
     net.eval()
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
-        pred = predict_batch(net, batch, device, amp_dtype, channels_last)
+        pred = predict_batch(net, batch, device, amp_dtype, channels_last, keep_lidar=keep_lidar)
         if with_metrics:
             if split_see_through:
                 batch = {**batch, "see_through": see_through_mask(batch["d"].cpu().float(), batch["gt"].cpu().float())}
             predictors["model"].add(pred, batch)
-            if baselines:
-                for name in BASELINES:
-                    predictors[name].add(baseline_fill(batch, name), batch)
+            for name in fills:
+                predictors[name].add(baseline_fill(batch, name), batch)
         if save_pred is not None:
             for name, depth in zip(batch["name"], pred.cpu().numpy()):
                 write_depth_png(save_pred / (file_names or {}).get(name, f"{name}.png"), depth[0])
@@ -189,6 +197,7 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     """Metrics of a checkpoint on --val (table + JSON + markdown), or a --test submission folder."""
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     net, state = load_model(args.evaluate, device)
+    check_keep_lidar(args, net.modality)
     try:
         args = _inherit_data_options(args, state.get("args", {}), options.explicit_options(argv))
     except ValueError as exc:
@@ -203,12 +212,13 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     if args.test and save_pred is None:
         save_pred = out_dir / "test_submission"
     size = evaluated_size(dataset)
-    print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples, {size})", flush=True)
+    kept = ", the LiDAR's depth kept at its pixels" if args.keep_lidar else ""
+    print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples, {size}{kept})", flush=True)
     results = evaluate_loader(net, loader, device, amp_dtype=amp_dtype, channels_last=args.channels_last,
                               baselines=args.baselines and not args.test, save_pred=save_pred,
                               file_names=prediction_file_names(dataset), with_metrics=not args.test,
                               progress=not args.no_progress,
-                              split_see_through=dataset.gt_kind == "heldout_lidar")
+                              split_see_through=dataset.gt_kind == "heldout_lidar", keep_lidar=args.keep_lidar)
     if args.test:
         print(f"KITTI submission ({len(dataset)} uint16 PNGs): {save_pred}")
         return 0
@@ -216,10 +226,10 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     print(f"devkit metrics on {split}, {size}:\n{results_table(results, titles=titles)}")
     record = {"checkpoint": str(args.evaluate), "split": split, "data_folder": str(data_folder),
               "data_layout": args.data_layout, "gt_kind": dataset.gt_kind, "n_samples": len(dataset),
-              "image_size": size, "results": results}
-    stem = eval_file_stem(args.evaluate, split)
+              "image_size": size, "keep_lidar": args.keep_lidar, "results": results}
+    stem = eval_file_stem(args.evaluate, split, args.keep_lidar)
     helper.write_json(out_dir / f"{stem}.json", record)
-    helper.atomic_write_text(out_dir / f"{stem}.md", f"# {args.evaluate} on {split}, {size}\n\n"
+    helper.atomic_write_text(out_dir / f"{stem}.md", f"# {args.evaluate} on {split}, {size}{kept}\n\n"
                              f"{results_table(results, markdown=True, titles=titles)}\n")
     print(f"metrics written to {out_dir / stem}.json and .md")
     if save_pred is not None:
@@ -227,11 +237,11 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     return 0
 
 
-def eval_file_stem(checkpoint: str | Path, split: str) -> str:
+def eval_file_stem(checkpoint: str | Path, split: str, keep_lidar: bool = False) -> str:
     """Name of the metrics files of ``checkpoint`` on ``split``: ``eval_<checkpoint stem>_<split>``
-    (e.g. eval_best_select), so that evaluating best.pth and last.pth, or two checkpoints of one
-    folder, never overwrites the other's."""
-    return f"eval_{Path(checkpoint).stem}_{split}"
+    (e.g. eval_best_select; ``_keep_lidar`` appended with --keep-lidar), so that evaluating best.pth and
+    last.pth, two checkpoints of one folder, or one with and without --keep-lidar never overwrites the other's."""
+    return f"eval_{Path(checkpoint).stem}_{split}" + ("_keep_lidar" if keep_lidar else "")
 
 
 def evaluated_size(dataset) -> str:

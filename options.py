@@ -354,6 +354,10 @@ def _add_eval_options(group) -> None:
     group.add_argument("--baselines", action="store_true",
                        help="with --evaluate: also evaluate the classical fills of the LiDAR (nearest "
                             "neighbour and IP-Basic)")
+    group.add_argument("--keep-lidar", action="store_true",
+                       help="with --evaluate / --predict: output the LiDAR's own depth at its pixels and the network's "
+                            "elsewhere (points seen through a nearer object, > 1.5 m beyond their 7 x 7 window's "
+                            "nearest, keep the network's)")
     group.add_argument("--eval-out", type=Path, default=None,
                        help="with --evaluate: folder for metrics JSON/markdown (default: the checkpoint's)")
     group.add_argument("--predict", type=Path, nargs="?", const=SHIPPED_CHECKPOINT, default=None, metavar="CKPT",
@@ -397,7 +401,7 @@ def explicit_options(argv: list[str] | None = None) -> set[str]:
 
 # Options a resumed run takes from the command line, never from the checkpoint.
 NOT_INHERITED = {"resume", "init_from", "evaluate", "predict", "start_epoch", "test", "save_pred", "baselines",
-                 "eval_out", "rgb", "sparse", "intrinsics", "out"}
+                 "keep_lidar", "eval_out", "rgb", "sparse", "intrinsics", "out"}
 
 
 def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]) -> argparse.Namespace:
@@ -509,6 +513,8 @@ def _check_actions(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} needs --evaluate CKPT")
     if args.baselines and args.evaluate is None:
         raise ValueError("--baselines needs --evaluate CKPT")
+    if args.keep_lidar and args.evaluate is None and args.predict is None:
+        raise ValueError("--keep-lidar needs --evaluate CKPT or --predict CKPT")
     if args.predict is not None and args.out is None:
         raise ValueError("--predict needs --out DIR")
     if args.predict is None:

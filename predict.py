@@ -11,7 +11,7 @@ import torch
 
 import visualize
 from model import DepthCompletionNet
-from wiring import InputError, load_model, predict_batch
+from wiring import InputError, check_keep_lidar, load_model, predict_batch
 
 # ============================================================================ --predict
 
@@ -83,8 +83,9 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
 
 
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
-                   device: torch.device) -> np.ndarray:
-    """rgb: H x W x 3 uint8, sparse: H x W metres (either may be None if unused). Returns H x W metres."""
+                   device: torch.device, keep_lidar: bool = False) -> np.ndarray:
+    """rgb: H x W x 3 uint8, sparse: H x W metres (either may be None if unused). Returns H x W metres;
+    ``keep_lidar``: the LiDAR's depth at its pixels (``scaffold.keep_lidar_depths``)."""
     from dataloaders.transforms import rgb_to_grey
     batch = {}
     if rgb is not None:
@@ -92,7 +93,7 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
         batch["g"] = torch.from_numpy(np.asarray(rgb_to_grey(rgb), dtype=np.float32).reshape(1, *rgb.shape[:2]))[None]
     if sparse is not None:
         batch["d"] = torch.from_numpy(sparse.astype(np.float32))[None, None]
-    return predict_batch(net, batch, device).cpu().numpy()[0, 0]
+    return predict_batch(net, batch, device, keep_lidar=keep_lidar).cpu().numpy()[0, 0]
 
 
 def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path) -> None:
@@ -125,6 +126,7 @@ def run_predict(args: Namespace) -> int:
     from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     net, _ = load_model(args.predict, device)
+    check_keep_lidar(args, net.modality)
     out = Path(args.out)
     pairs = pair_predict_inputs(args, net.modality)
     check_predict_inputs(args, pairs, out)  # every input before the first output
@@ -138,7 +140,7 @@ def run_predict(args: Namespace) -> int:
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
         K = None if args.intrinsics is None else read_predict_intrinsics(args.intrinsics, stem, args.camera)
-        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device)
+        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device, args.keep_lidar)
         write_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = visualize.colorize_depth(depth, max_depth, args.colormap)

@@ -123,3 +123,24 @@ def select_depth(scaffold, candidates, raw):
     gate = gate_raw + (gate_raw.clamp(0.0, 1.0) - gate_raw).detach()
     mixed = (torch.softmax(logits, dim=1) * candidates).sum(dim=1, keepdim=True)
     return apply_residual(scaffold + gate * (mixed - scaffold), residual)
+
+
+def keep_lidar_depths(pred, sparse):
+    """``--keep-lidar``: the LiDAR's own depth at its pixels, the prediction elsewhere.
+
+    A fill or a network moves the depth at the LiDAR's pixels (IP-Basic's dilation and blur, a learned
+    correction), where the sensor itself is the best estimate, except at the points it sees through a
+    nearer object beside the camera: those are dropped first (``criteria.remove_sparse_outliers``, KBNet's
+    rule: > 1.5 m beyond the nearest point of their 7 x 7 window) and keep the prediction.
+
+    Args:
+        pred: N x 1 x H x W predicted depth, metres.
+        sparse: N x 1 x H x W input LiDAR depth, metres (0 = no point), same device.
+    Returns:
+        N x 1 x H x W metres, dtype of ``pred``.
+    """
+    from criteria import remove_sparse_outliers
+    if pred.shape != sparse.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and sparse {tuple(sparse.shape)} must have the same shape")
+    kept = remove_sparse_outliers(sparse.float())
+    return pred.where(kept <= 0, kept.to(pred.dtype))

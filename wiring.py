@@ -319,10 +319,23 @@ def make_loader(dataset, batch_size: int, args: Namespace, device: torch.device,
 
 
 
+def check_keep_lidar(args: Namespace, modality: str) -> None:
+    """--keep-lidar needs a network that takes the LiDAR: InputError naming the checkpoint otherwise."""
+    if args.keep_lidar and not modality.endswith("d"):
+        checkpoint = args.evaluate if args.evaluate is not None else args.predict
+        raise InputError(f"--keep-lidar: {checkpoint} takes input {modality!r}, no LiDAR to keep")
+
+
 def predict_batch(net: torch.nn.Module, batch: Mapping[str, Any], device: torch.device,
-                  amp_dtype: torch.dtype | None = None, channels_last: bool = False) -> torch.Tensor:
-    """Eval-mode prediction N x 1 x H x W metres (float32, on ``device``)."""
+                  amp_dtype: torch.dtype | None = None, channels_last: bool = False,
+                  keep_lidar: bool = False) -> torch.Tensor:
+    """Eval-mode prediction N x 1 x H x W metres (float32, on ``device``); ``keep_lidar``: the input LiDAR's
+    depth at its pixels (``scaffold.keep_lidar_depths``; the batch must hold "d")."""
     batch = to_device(batch, device, channels_last)
     with torch.no_grad(), autocast(device, amp_dtype):
-        return net(model_inputs(batch, net.modality)).float()
+        pred = net(model_inputs(batch, net.modality)).float()
+    if keep_lidar:
+        from scaffold import keep_lidar_depths
+        pred = keep_lidar_depths(pred, batch["d"].float())
+    return pred
 

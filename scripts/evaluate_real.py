@@ -1,6 +1,6 @@
 """Score checkpoints on the real KITTI frames with semi-dense GT, beside nearest fill and IP-Basic.
 
-    python scripts/evaluate_real.py checkpoints/s2d_real_d_ipbasic.pth
+    python scripts/evaluate_real.py checkpoints/synthetic_kitti_scale_d_select.pth [--keep-lidar]
     python scripts/evaluate_real.py A.pth B.pth --data-folder ../shared/realdata/kitti_dc_gt --out docs/results/real
 
 The frames: a folder in the official KITTI depth-completion layout (default ``../shared/realdata/kitti_dc_gt``
@@ -24,8 +24,10 @@ SPLITS = {"full": "val", "select": "select"}
 KEYS = ("rmse", "mae", "irmse", "imae")
 
 
-def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads: int) -> dict[str, dict]:
-    """{predictor: metrics} of ``val`` ("full" / "select"): every checkpoint, then nearest and ip_basic."""
+def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads: int,
+                   keep_lidar: bool = False) -> dict[str, dict]:
+    """{predictor: metrics} of ``val`` ("full" / "select"): every checkpoint, then nearest and ip_basic; with
+    ``keep_lidar`` also every checkpoint as "<stem> + LiDAR kept" and "ip_basic_kept" (``--keep-lidar``)."""
     import torch
 
     import options
@@ -39,10 +41,16 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
         args = options.parse_args(["--evaluate", str(path), "--data-folder", str(data_folder), "--val", val,
                                    "-w", "0", "-b", "1"])
         dataset = build_dataset(args, SPLITS[val], net.modality, data_folder)
-        out = evaluate_loader(net, make_loader(dataset, 1, args, device), device, baselines=index == 0)
+        loader = make_loader(dataset, 1, args, device)
+        out = evaluate_loader(net, loader, device, baselines=index == 0)
         results[path.stem] = out["model"]["gt"]
+        if keep_lidar:
+            kept = evaluate_loader(net, loader, device, baselines=index == 0, keep_lidar=True)
+            results[f"{path.stem} + LiDAR kept"] = kept["model"]["gt"]
         if index == 0:
             results["nearest"], results["ip_basic"] = out["nearest"]["gt"], out["ip_basic"]["gt"]
+            if keep_lidar:
+                results["ip_basic_kept"] = kept["ip_basic_kept"]["gt"]
     return results
 
 
@@ -83,12 +91,16 @@ def parse_frame_args(parser: argparse.ArgumentParser, argv: list[str] | None) ->
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path, help="checkpoints to score")
+    parser.add_argument("--keep-lidar", action="store_true",
+                        help="also score each checkpoint, and IP-Basic, with the LiDAR's depth kept at its pixels "
+                             "(main.py --keep-lidar)")
     add_frame_options(parser, "real_frames")
     args = parse_frame_args(parser, argv)
     for path in args.checkpoints:
         if not path.is_file():
             parser.error(f"checkpoint {path}: no such file")
-    results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads) for val in args.splits}
+    results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads, args.keep_lidar)
+               for val in args.splits}
     text = table(results)
     print(text)
     if args.out is not None:

@@ -47,13 +47,18 @@ def test_shipped_checkpoint_on_the_real_frames_with_semi_dense_gt():
 
 def test_kitti_scale_checkpoint_beats_ip_basic_on_the_real_frames():
     """Measured when shipped (README): trained on the KITTI-scale synthetic world only, it is below IP-Basic
-    in RMSE and MAE on both splits (by 0.1-2 %: a regression guard, not the issue's 5 % target)."""
+    in RMSE and MAE on both splits (by 0.1-2 %: a regression guard, not the issue's 5 % target). With
+    --keep-lidar its MAE falls further (-3.9 / -2.2 % vs IP-Basic), and stays below IP-Basic's with the LiDAR
+    kept too, at the same RMSE."""
     import evaluate_real
     data = realdata("kitti_dc_gt")
     for val in ("full", "select"):
-        results = evaluate_real.evaluate_split([KITTI_SCALE], data, val, threads=1)
+        results = evaluate_real.evaluate_split([KITTI_SCALE], data, val, threads=1, keep_lidar=True)
         model, ip_basic = results[KITTI_SCALE.stem], results["ip_basic"]
         assert model["rmse"] < ip_basic["rmse"] and model["mae"] < ip_basic["mae"], (val, model, ip_basic)
+        kept = results[f"{KITTI_SCALE.stem} + LiDAR kept"]
+        assert kept["mae"] < 0.99 * model["mae"] and kept["mae"] < results["ip_basic_kept"]["mae"] < ip_basic["mae"]
+        assert kept["rmse"] < 1.001 * model["rmse"], (val, kept, model)
 
 
 @pytest.mark.parametrize("checkpoint", [SHIPPED, KITTI_SCALE], ids=["rgbd", "d"])

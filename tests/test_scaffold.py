@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
+import helper
 import main
 import options
 from baselines import ip_basic_fill, nearest_fill
 from dataloaders.depth_io import read_depth_png, write_depth_png
 from model import DepthCompletionNet, count_parameters
-from scaffold import n_candidates, scaffold_fill, select_depth
+from scaffold import keep_lidar_depths, n_candidates, scaffold_fill, select_depth
 from tests.test_main import CPU, tiny_args, tiny_dataset_root
 from trainer import Trainer
 
@@ -195,3 +196,53 @@ def _k_file(tmp_path: Path) -> Path:
     path = tmp_path / "K.txt"
     path.write_text("100 0 64\n0 100 20\n0 0 1\n")
     return path
+
+
+def test_keep_lidar_keeps_the_points_in_view_and_not_those_seen_through():
+    sparse = torch.zeros(1, 1, 20, 30)
+    sparse[0, 0, 5, 5], sparse[0, 0, 5, 7] = 4.0, 25.0  # 25 m seen through beside a 4 m point (2 px apart)
+    sparse[0, 0, 15, 22] = 30.0  # alone in its window: kept
+    pred = torch.full((1, 1, 20, 30), 9.0)
+    out = keep_lidar_depths(pred, sparse)
+    assert out[0, 0, 5, 5] == 4.0 and out[0, 0, 15, 22] == 30.0 and out[0, 0, 5, 7] == 9.0
+    assert (out == 9.0).sum() == 20 * 30 - 2 and (sparse[0, 0, 5, 7] == 25.0)  # the input is untouched
+    with pytest.raises(ValueError, match="same shape"):
+        keep_lidar_depths(pred[..., :10], sparse)
+
+
+def test_keep_lidar_in_evaluate_and_predict(tiny_root, tmp_path, capsys):
+    """The untrained scaffold network outputs IP-Basic exactly, so with --keep-lidar it scores as IP-Basic with
+    the LiDAR kept ("ip_basic_kept"), under its own metrics file; --predict writes the LiDAR's depth at its pixels."""
+    net = DepthCompletionNet("d", 18, width=8, scaffold="ipbasic")
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    common = ["--data-folder", str(tiny_root), "--eval-out", str(tmp_path), "--baselines", "--no-progress",
+              "--max-val-samples", "3", "-w", "0", "--cpu"]
+    assert main.main(["--evaluate", str(ckpt), *common]) == 0
+    assert main.main(["--evaluate", str(ckpt), "--keep-lidar", *common]) == 0
+    assert "the LiDAR's depth kept at its pixels" in capsys.readouterr().out
+    plain = json.loads((tmp_path / "eval_net_select.json").read_text())["results"]
+    kept = json.loads((tmp_path / "eval_net_select_keep_lidar.json").read_text())
+    assert kept["keep_lidar"] and set(kept["results"]) == {"model", "nearest", "ip_basic", "ip_basic_kept"}
+    kept = kept["results"]
+    assert plain["model"]["gt"]["mae"] == pytest.approx(plain["ip_basic"]["gt"]["mae"], rel=1e-6)
+    assert kept["model"]["gt"]["mae"] == pytest.approx(kept["ip_basic_kept"]["gt"]["mae"], rel=1e-6)
+    assert kept["model"]["gt"]["mae"] != pytest.approx(plain["model"]["gt"]["mae"], rel=1e-6)
+
+    sparse = sparse_batch(1, 40, 128)["d"][0, 0].numpy()
+    write_depth_png(tmp_path / "in" / "frame.png", sparse)
+    assert main.main(["--predict", str(ckpt), "--sparse", str(tmp_path / "in" / "frame.png"), "--keep-lidar",
+                      "--out", str(tmp_path / "pred"), "--cpu"]) == 0
+    depth, lidar = read_depth_png(tmp_path / "pred" / "frame_depth.png"), read_depth_png(tmp_path / "in" / "frame.png")
+    in_view = keep_lidar_depths(torch.zeros(1, 1, 40, 128), torch.from_numpy(lidar)[None, None])[0, 0].numpy() > 0
+    assert in_view.sum() > 100 and np.abs(depth - lidar)[in_view].max() <= 1 / 256
+
+    rgb_net = tmp_path / "rgb.pth"
+    rgb_only = DepthCompletionNet("rgb", 18, width=8)
+    helper.save_checkpoint(rgb_net, {"model": rgb_only.state_dict(), "model_config": rgb_only.to_config()})
+    capsys.readouterr()
+    assert main.main(["--evaluate", str(rgb_net), "--keep-lidar", *common]) == 2
+    assert f"--keep-lidar: {rgb_net} takes input 'rgb'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main.main(["--keep-lidar", "--data-folder", str(tiny_root)])
+    assert exit_info.value.code == 2 and "--keep-lidar needs --evaluate" in capsys.readouterr().err
