@@ -24,10 +24,17 @@ SPLITS = {"full": "val", "select": "select"}
 KEYS = ("rmse", "mae", "irmse", "imae")
 
 
+def checkpoint_names(checkpoints: list[Path]) -> list[str]:
+    """Row names: the file stems, or "<folder>/<stem>" where two checkpoints share a stem (RUN_A/last.pth,
+    RUN_B/last.pth), so that no row overwrites another."""
+    stems = [path.stem for path in checkpoints]
+    return [f"{path.parent.name}/{path.stem}" if stems.count(path.stem) > 1 else path.stem for path in checkpoints]
+
+
 def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads: int,
                    keep_lidar: bool = False) -> dict[str, dict]:
-    """{predictor: metrics} of ``val`` ("full" / "select"): every checkpoint, then nearest and ip_basic; with
-    ``keep_lidar`` also every checkpoint as "<stem> + LiDAR kept" and "ip_basic_kept" (``--keep-lidar``)."""
+    """{predictor: metrics} of ``val`` ("full" / "select"): every checkpoint (``checkpoint_names``), then nearest
+    and ip_basic; with ``keep_lidar`` also every checkpoint as "<name> + LiDAR kept" and "ip_basic_kept"."""
     import torch
 
     import options
@@ -36,6 +43,7 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     results = {}
+    names = checkpoint_names(checkpoints)
     for index, path in enumerate(checkpoints):
         net, _ = load_model(path, device)
         args = options.parse_args(["--evaluate", str(path), "--data-folder", str(data_folder), "--val", val,
@@ -43,10 +51,10 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
         dataset = build_dataset(args, SPLITS[val], net.modality, data_folder)
         loader = make_loader(dataset, 1, args, device)
         out = evaluate_loader(net, loader, device, baselines=index == 0)
-        results[path.stem] = out["model"]["gt"]
+        results[names[index]] = out["model"]["gt"]
         if keep_lidar:
             kept = evaluate_loader(net, loader, device, baselines=index == 0, keep_lidar=True)
-            results[f"{path.stem} + LiDAR kept"] = kept["model"]["gt"]
+            results[f"{names[index]} + LiDAR kept"] = kept["model"]["gt"]
         if index == 0:
             results["nearest"], results["ip_basic"] = out["nearest"]["gt"], out["ip_basic"]["gt"]
             if keep_lidar:

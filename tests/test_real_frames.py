@@ -82,3 +82,9 @@ def test_predict_on_a_real_raw_frame_agrees_with_its_lidar(tmp_path, checkpoint)
     valid = lidar > 0
     assert depth.shape == lidar.shape and (depth > 0).all()
     assert np.median(np.abs(depth[valid] - lidar[valid])) < 0.1  # metres (the quick-start net: 3.3 m)
+
+
+def test_checkpoints_sharing_a_stem_get_their_own_rows():
+    import evaluate_real
+    names = evaluate_real.checkpoint_names([Path("runs/a/last.pth"), Path("runs/b/last.pth"), Path("x/best.pth")])
+    assert names == ["a/last", "b/last", "best"]
