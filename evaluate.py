@@ -107,13 +107,9 @@ BASELINES = ("nearest", "ip_basic")  # scaffold.py's fills, under their table na
 
 
 def baseline_fill(batch: Mapping[str, Any], name: str) -> torch.Tensor:
-    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds; "ip_basic_kept": IP-Basic
-    with the LiDAR's depth at its pixels, ``scaffold.keep_lidar_depths``): N x 1 x H x W metres (CPU)."""
-    from scaffold import keep_lidar_depths, scaffold_fill
-    sparse = batch["d"].cpu()
-    if name == "ip_basic_kept":
-        return keep_lidar_depths(scaffold_fill(sparse, "ipbasic"), sparse.float())
-    return scaffold_fill(sparse, {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
+    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds): N x 1 x H x W metres (CPU)."""
+    from scaffold import scaffold_fill
+    return scaffold_fill(batch["d"].cpu(), {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
 
 
 
@@ -151,10 +147,13 @@ def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device
         REGION_TITLES.
     """
     from dataloaders.depth_io import write_depth_png
+    from scaffold import keep_lidar_depths
     from tqdm import tqdm
     predictors = {"model": EvaluationAccumulator()}
-    fills = (*BASELINES, *(["ip_basic_kept"] if keep_lidar else [])) if baselines else ()
+    fills = BASELINES if baselines else ()
     predictors.update({name: EvaluationAccumulator() for name in fills})
+    if baselines and keep_lidar:
+        predictors["ip_basic_kept"] = EvaluationAccumulator()
     net.eval()
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         pred = predict_batch(net, batch, device, amp_dtype, channels_last, keep_lidar=keep_lidar)
@@ -163,7 +162,10 @@ def evaluate_loader(net: torch.nn.Module, loader: Iterable, device: torch.device
                 batch = {**batch, "see_through": see_through_mask(batch["d"].cpu().float(), batch["gt"].cpu().float())}
             predictors["model"].add(pred, batch)
             for name in fills:
-                predictors[name].add(baseline_fill(batch, name), batch)
+                fill = baseline_fill(batch, name)
+                predictors[name].add(fill, batch)
+                if name == "ip_basic" and keep_lidar:  # the same fill, with the LiDAR kept
+                    predictors["ip_basic_kept"].add(keep_lidar_depths(fill, batch["d"].cpu().float()), batch)
         if save_pred is not None:
             for name, depth in zip(batch["name"], pred.cpu().numpy()):
                 write_depth_png(save_pred / (file_names or {}).get(name, f"{name}.png"), depth[0])

@@ -50,15 +50,16 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
                                    "-w", "0", "-b", "1"])
         dataset = build_dataset(args, SPLITS[val], net.modality, data_folder)
         loader = make_loader(dataset, 1, args, device)
-        out = evaluate_loader(net, loader, device, baselines=index == 0)
+        # the fills once, in the last pass: with keep_lidar it also scores IP-Basic with the LiDAR kept
+        out = evaluate_loader(net, loader, device, baselines=index == 0 and not keep_lidar)
         results[names[index]] = out["model"]["gt"]
         if keep_lidar:
-            kept = evaluate_loader(net, loader, device, baselines=index == 0, keep_lidar=True)
-            results[f"{names[index]} + LiDAR kept"] = kept["model"]["gt"]
+            out = evaluate_loader(net, loader, device, baselines=index == 0, keep_lidar=True)
+            results[f"{names[index]} + LiDAR kept"] = out["model"]["gt"]
         if index == 0:
             results["nearest"], results["ip_basic"] = out["nearest"]["gt"], out["ip_basic"]["gt"]
             if keep_lidar:
-                results["ip_basic_kept"] = kept["ip_basic_kept"]["gt"]
+                results["ip_basic_kept"] = out["ip_basic_kept"]["gt"]
     return results
 
 
