@@ -63,13 +63,22 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return total / mask.sum().clamp(min=1)
 
 
+def _masked_error(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(pred - target, target > 0)``, the difference zeroed off the mask *before* any square or abs:
+    an infinite prediction where there is no target would otherwise give a finite loss with a NaN
+    gradient (inf x 0 in the backward pass of the square)."""
+    mask = (target > 0).detach()
+    return torch.where(mask, pred - target, torch.zeros_like(pred)), mask
+
+
 class MaskedMSELoss(nn.Module):
     """Mean of ``(pred - target)^2`` (metres^2) over the pixels where ``target > 0``."""
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """pred, target: ``N x 1 x H x W`` metres. Returns a scalar."""
         _check_same_shape(pred, target)
-        return _masked_mean((pred - target) ** 2, (target > 0).detach())
+        error, mask = _masked_error(pred, target)
+        return _masked_mean(error ** 2, mask)
 
 
 class MaskedL1Loss(nn.Module):
@@ -78,7 +87,8 @@ class MaskedL1Loss(nn.Module):
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """pred, target: ``N x 1 x H x W`` metres. Returns a scalar."""
         _check_same_shape(pred, target)
-        return _masked_mean((pred - target).abs(), (target > 0).detach())
+        error, mask = _masked_error(pred, target)
+        return _masked_mean(error.abs(), mask)
 
 
 class MaskedBerHuLoss(nn.Module):
@@ -101,9 +111,10 @@ class MaskedBerHuLoss(nn.Module):
         """pred, target: ``N x 1 x H x W`` metres. Returns a scalar."""
         _check_same_shape(pred, target)
         c = self.threshold_m
-        error = (pred - target).abs()
+        error, mask = _masked_error(pred, target)
+        error = error.abs()
         berhu = torch.where(error <= c, error, (error ** 2 + c * c) / (2 * c))
-        return _masked_mean(berhu, (target > 0).detach())
+        return _masked_mean(berhu, mask)
 
 
 PHOTO_REGIONS = ("all", "above-lidar")

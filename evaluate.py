@@ -15,8 +15,8 @@ import torch
 import helper
 import options
 from metrics import METRIC_KEYS, MetricAccumulator, as_devkit_scores, format_metrics_table
-from wiring import (InputError, amp_settings, build_dataset, check_keep_lidar, load_model, make_loader,
-                    predict_batch, resolve_data_folder)
+from wiring import (InputError, ReadErrors, amp_settings, build_dataset, check_keep_lidar, check_network_options,
+                    load_model, make_loader, predict_batch, resolve_data_folder)
 
 # ============================================================================ evaluation core
 
@@ -199,6 +199,7 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     """Metrics of a checkpoint on --val (table + JSON + markdown), or a --test submission folder."""
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     net, state = load_model(args.evaluate, device)
+    check_network_options(args, options.explicit_options(argv), net.to_config(), "--evaluate", args.evaluate)
     check_keep_lidar(args, net.modality)
     try:
         args = _inherit_data_options(args, state.get("args", {}), options.explicit_options(argv))
@@ -213,10 +214,16 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     save_pred = args.save_pred
     if args.test and save_pred is None:
         save_pred = out_dir / "test_submission"
-    size = evaluated_size(dataset)
+    for folder in (out_dir, save_pred):  # before the evaluation, not after it: a file there, a read-only folder
+        if folder is not None:
+            helper.check_writable(folder)
+    try:
+        size = evaluated_size(dataset)
+    except (ValueError, OSError) as exc:  # the readers name the file
+        raise InputError(f"{split} of {data_folder}: {exc}") from None
     kept = ", the LiDAR's depth kept at its pixels" if args.keep_lidar else ""
     print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples, {size}{kept})", flush=True)
-    results = evaluate_loader(net, loader, device, amp_dtype=amp_dtype, channels_last=args.channels_last,
+    results = evaluate_loader(net, ReadErrors(loader, f"{split} sample"), device, amp_dtype=amp_dtype, channels_last=args.channels_last,
                               baselines=args.baselines and not args.test, save_pred=save_pred,
                               file_names=prediction_file_names(dataset), with_metrics=not args.test,
                               progress=not args.no_progress,
@@ -256,12 +263,14 @@ def evaluated_size(dataset) -> str:
 
 
 DATA_PATH_OPTIONS = ("data_folder", "raw_folder", "cache_dir", "projection_cache")
-DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation", "crop")
+DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation", "crop",
+                      "sparsify", "cameras")
 
 
 def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: set[str]) -> Namespace:
-    """Evaluate on the checkpoint's data (folder, layout, drives, val / held-out shares, --crop, so that
-    --evaluate and --final-eval score what val.csv scored) unless told otherwise.
+    """Evaluate on the checkpoint's data (folder, layout, drives, val / held-out shares, --crop, --sparsify,
+    --cameras, and, on the run's own data folder, its --val split, so that --evaluate and --final-eval score
+    what val.csv scored) unless told otherwise.
 
     Raises ValueError (naming the option) when the result is inconsistent, e.g. --val select on raw drives.
     """
@@ -272,8 +281,11 @@ def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: s
     for name in DATA_VALUE_OPTIONS:
         if name not in explicit and name in saved:
             setattr(merged, name, saved[name])
-    if "val" not in explicit:
-        merged.val = options.default_val(merged.data_layout)
+    if "val" not in explicit:  # the run's split on the run's own data; the layout's default on other data
+        own_data = "data_folder" not in explicit and saved.get("data_folder") is not None
+        same_layout = saved.get("data_layout", "kitti") == merged.data_layout
+        merged.val = saved["val"] if own_data and same_layout and saved.get("val") else \
+            options.default_val(merged.data_layout)
     options.check_layout(merged)
     return merged
 

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.predict is not None:
             from predict import run_predict
-            return run_predict(args)
+            return run_predict(args, argv)
         if args.evaluate is not None:
             from evaluate import run_evaluate
             return run_evaluate(args, argv)

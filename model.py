@@ -435,8 +435,11 @@ class DepthCompletionNet(nn.Module):
             x = self.conv6(x)
         for k in range(self.pairs, 0, -1):
             x = self._decoder_step(k, x, skips)
-        y = self.convtf(x)
-        return y[:, :, :height, :width].float()
+        # The last conv in float32 even under --amp: its output is the depth (metres / output_scale) of
+        # the paper's network, and bf16's 8 significant bits would round it to 20-40 cm steps beyond 25 m.
+        with torch.autocast(x.device.type, enabled=False):
+            y = self.convtf(x.float())
+        return y[:, :, :height, :width]
 
     def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None,
                      candidates: torch.Tensor | None = None) -> torch.Tensor:

@@ -49,7 +49,7 @@ examples:
   python main.py -m dense -i rgbd --data-folder /data/kitti
   # 4 GPUs (DistributedDataParallel); -b is the batch size of EACH process
   torchrun --nproc_per_node=4 main.py -m sparse+photo -i rgbd --data-folder /data/kitti -b 2
-  # evaluate a checkpoint, with the nearest-neighbour baseline, and save the predictions
+  # evaluate a checkpoint beside the classical fills (nearest neighbour, IP-Basic), and save the predictions
   python main.py --evaluate results/RUN/best.pth --baselines --save-pred preds/
   # a KITTI test-server submission folder
   python main.py --evaluate results/RUN/best.pth --test --save-pred submission/
@@ -487,6 +487,9 @@ def check_layout(args: argparse.Namespace) -> None:
                              f"held-out frames and points), got {value}")
 
 
+PHOTO_SWITCHES = ("photo_ssim", "photo_min_reproj", "photo_automask")
+
+
 def apply_loss_preset(args: argparse.Namespace) -> None:
     """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth,
     --w-smooth and --drop-input-points (an explicit value wins over the preset's)."""
@@ -495,6 +498,13 @@ def apply_loss_preset(args: argparse.Namespace) -> None:
             and args.predict is None:
         warnings.warn(f"--w-smooth {args.w_smooth:g} has no effect with --train-mode {args.train_mode}: only the "
                       "photometric modes (photo, sparse+photo, dense+photo) have a smoothness term", stacklevel=4)
+    training = args.evaluate is None and args.predict is None
+    if training and not args.train_mode.endswith("photo"):
+        unused = [name for name in PHOTO_SWITCHES if getattr(args, name)]
+        if unused:
+            warnings.warn(f"{', '.join('--' + name.replace('_', '-') for name in unused)} has no effect with "
+                          f"--train-mode {args.train_mode}: only the photometric modes (photo, sparse+photo, "
+                          "dense+photo) have a photometric term", stacklevel=4)
     for name, value in preset.items():
         if isinstance(value, bool):
             setattr(args, name, getattr(args, name) or value)
@@ -513,16 +523,24 @@ def _check_actions(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} needs --evaluate CKPT")
     if args.baselines and args.evaluate is None:
         raise ValueError("--baselines needs --evaluate CKPT")
+    if args.test and args.baselines:
+        raise ValueError("--baselines scores the classical fills against the GT, which --test (KITTI's anonymous "
+                         "test set) does not have: omit one")
+    if args.test and args.max_val_samples is not None:
+        raise ValueError("--max-val-samples would leave frames out of the --test submission (KITTI needs all "
+                         "of them): omit it")
+    if args.predict is None and args.ply_max_depth is not None:
+        raise ValueError("--ply-max-depth is only used with --predict")
     if args.keep_lidar and args.evaluate is None and args.predict is None:
-        raise ValueError("--keep-lidar needs --evaluate CKPT or --predict CKPT")
+        raise ValueError("--keep-lidar needs --evaluate CKPT or --predict [CKPT]")
     if args.predict is not None and args.out is None:
         raise ValueError("--predict needs --out DIR")
     if args.predict is None:
         for name in ("rgb", "sparse", "intrinsics", "out"):
             if getattr(args, name) is not None:
-                raise ValueError(f"--{name} is only used with --predict CKPT")
+                raise ValueError(f"--{name} is only used with --predict")
         if args.color_bar:
-            raise ValueError("--color-bar is only used with --predict CKPT")
+            raise ValueError("--color-bar is only used with --predict")
     if args.split is not None and args.input not in ("rgbd", "gd"):
         raise ValueError(f"--split sets the depth/image branches of conv1: needs --input rgbd or gd, "
                          f"not {args.input}")
@@ -556,6 +574,9 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
+    if args.drop_loss != "all" and args.drop_input_points == 0:
+        raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
+                         "none are hidden: give --drop-input-points F > 0")
     if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
         raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
     if not args.photo_min_parallax >= 0:

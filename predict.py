@@ -3,15 +3,17 @@ intrinsics, and the writers (uint16 depth PNG, colour PNG, coloured PLY point cl
 """
 from __future__ import annotations
 
+import sys
 from argparse import Namespace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+import options
 import visualize
 from model import DepthCompletionNet
-from wiring import InputError, check_keep_lidar, load_model, predict_batch
+from wiring import InputError, amp_settings, check_keep_lidar, check_network_options, load_model, predict_batch
 
 # ============================================================================ --predict
 
@@ -55,6 +57,10 @@ def pair_predict_inputs(args: Namespace, modality: str) -> list[tuple[str, Path 
         if rgbs and sparses and stem not in sparses:
             raise InputError(f"--rgb {rgbs[stem]} has no sparse depth with the same name in --sparse {args.sparse}")
         pairs.append((stem, rgbs.get(stem), sparses.get(stem)))
+    if rgbs and sparses:  # a LiDAR frame without its image would be left out without a word
+        for stem, path in sparses.items():
+            if stem not in rgbs:
+                raise InputError(f"--sparse {path} has no image with the same name in --rgb {args.rgb}")
     return pairs
 
 
@@ -82,10 +88,18 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
     return K
 
 
+# Options --predict would silently ignore: those of a dataset, of training and of evaluation.
+PREDICT_IGNORES = {"data_folder", "raw_folder", "resume", "init_from", "data_layout", "drives", "val", "crop",
+                   "train_crop", "sparsify", "cameras", "train_mode", "epochs", "lr", "max_train_samples",
+                   "max_val_samples", "final_eval", "test"}
+
+
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
-                   device: torch.device, keep_lidar: bool = False) -> np.ndarray:
+                   device: torch.device, keep_lidar: bool = False, amp_dtype: torch.dtype | None = None,
+                   channels_last: bool = False) -> np.ndarray:
     """rgb: H x W x 3 uint8, sparse: H x W metres (either may be None if unused). Returns H x W metres;
-    ``keep_lidar``: the LiDAR's depth at its pixels (``scaffold.keep_lidar_depths``)."""
+    ``keep_lidar``: the LiDAR's depth at its pixels (``scaffold.keep_lidar_depths``); ``amp_dtype`` /
+    ``channels_last``: --amp / --channels-last (the network must already be channels-last for the latter)."""
     from dataloaders.transforms import rgb_to_grey
     batch = {}
     if rgb is not None:
@@ -93,14 +107,38 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
         batch["g"] = torch.from_numpy(np.asarray(rgb_to_grey(rgb), dtype=np.float32).reshape(1, *rgb.shape[:2]))[None]
     if sparse is not None:
         batch["d"] = torch.from_numpy(sparse.astype(np.float32))[None, None]
-    return predict_batch(net, batch, device, keep_lidar=keep_lidar).cpu().numpy()[0, 0]
+    return predict_batch(net, batch, device, amp_dtype=amp_dtype, channels_last=channels_last,
+                         keep_lidar=keep_lidar).cpu().numpy()[0, 0]
+
+
+def check_calibration_size(intrinsics: Path, camera: str, image: Path, image_hw: tuple[int, int]) -> None:
+    """A KITTI calib_cam_to_cam.txt describes the whole rectified image (``S_rect_0X``): on an image of
+    another size (val_selection_cropped's 352 x 1216 crops) its K is off by the crop, so refuse it."""
+    from dataloaders.calibration import image_size
+    if intrinsics.is_dir() or "S_rect_" not in intrinsics.read_text():
+        return
+    calib_hw = image_size(intrinsics, camera)
+    if tuple(calib_hw) != tuple(image_hw):
+        raise InputError(f"--intrinsics {intrinsics}: its {camera} image is {calib_hw[0]}x{calib_hw[1]} (S_rect), "
+                         f"but {image} is {image_hw[0]}x{image_hw[1]} (HxW; a crop?): give the frame's own K "
+                         "(a 9-number file, or a folder of <name>.txt as KITTI's val_selection_cropped/intrinsics)")
 
 
 def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path) -> None:
     """Read every input (image, sparse depth, K) and check that they agree and that --out is writable,
     so that a bad file stops --predict before anything is written: InputError naming the file."""
     from dataloaders.depth_io import read_depth_png, read_rgb
+    from PIL import Image
     for stem, rgb_path, sparse_path in pairs:
+        if rgb_path is not None:
+            try:
+                with Image.open(rgb_path) as image:
+                    mode = image.mode
+            except OSError:
+                mode = None  # read_rgb below names the problem
+            if mode is not None and mode.startswith("I"):
+                raise InputError(f"--rgb {rgb_path}: a 16-bit single-channel PNG, a depth map rather than a camera "
+                                 "image (depth goes to --sparse)")
         try:
             rgb = read_rgb(rgb_path) if rgb_path is not None else None
         except (ValueError, OSError) as exc:  # the readers name the file
@@ -114,19 +152,34 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
         if args.intrinsics is not None:
             read_predict_intrinsics(args.intrinsics, stem, args.camera)
+            check_calibration_size(args.intrinsics, args.camera, rgb_path or sparse_path,
+                                   (rgb if rgb is not None else sparse).shape[:2])
+        if sparse is not None and not (sparse > 0).any():
+            print(f"warning: {sparse_path} holds no LiDAR point: the depth there is the network's guess without "
+                  "any measurement", file=sys.stderr, flush=True)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
 
 
-def run_predict(args: Namespace) -> int:
+def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     """Dense depth PNG, colourised PNG (with --color-bar: a labelled colour bar below it) and, with
-    --intrinsics, a coloured PLY point cloud per input."""
+    --intrinsics, a coloured PLY point cloud per input. ``argv``: the command line, to refuse the options
+    that --predict would ignore (a network option that disagrees with the checkpoint, training and data options)."""
     from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    explicit = options.explicit_options(argv)
+    ignored = sorted(explicit & PREDICT_IGNORES)
+    if ignored:
+        raise InputError(f"--{ignored[0].replace('_', '-')} is not used by --predict (it reads --rgb / --sparse "
+                         "files, not a dataset, and trains nothing): omit it")
     net, _ = load_model(args.predict, device)
+    check_network_options(args, explicit, net.to_config(), "--predict", args.predict)
     check_keep_lidar(args, net.modality)
+    amp_dtype, _ = amp_settings(args.amp, device)
+    if args.channels_last:
+        net = net.to(memory_format=torch.channels_last)
     out = Path(args.out)
     pairs = pair_predict_inputs(args, net.modality)
     check_predict_inputs(args, pairs, out)  # every input before the first output
@@ -140,7 +193,8 @@ def run_predict(args: Namespace) -> int:
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
         K = None if args.intrinsics is None else read_predict_intrinsics(args.intrinsics, stem, args.camera)
-        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device, args.keep_lidar)
+        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device, args.keep_lidar,
+                               amp_dtype, args.channels_last)
         write_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = visualize.colorize_depth(depth, max_depth, args.colormap)

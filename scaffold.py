@@ -142,5 +142,7 @@ def keep_lidar_depths(pred, sparse):
     from criteria import remove_sparse_outliers
     if pred.shape != sparse.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and sparse {tuple(sparse.shape)} must have the same shape")
-    kept = remove_sparse_outliers(sparse.float())
+    import torch
+    finite = torch.nan_to_num(sparse.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0)  # as the fill reads it
+    kept = remove_sparse_outliers(finite)
     return pred.where(kept <= 0, kept.to(pred.dtype))

@@ -41,9 +41,10 @@ from averaging import WeightAverage
 from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
 from metrics import MetricAccumulator, is_better
 from model import DepthCompletionNet, count_parameters
-from wiring import (InputError, amp_settings, autocast, build_criterion, build_dataset, drop_input_points,
-                    make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder,
-                    seed_everything, to_device)
+from wiring import (FREE_NETWORK_OPTIONS, NETWORK_OPTIONS, DataError, InputError, ReadErrors, amp_settings,
+                    autocast, build_criterion, build_dataset, check_network_options, drop_input_points,
+                    make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder, seed_everything,
+                    to_device)
 
 # ============================================================================ training
 
@@ -115,45 +116,6 @@ class NonFiniteWeightsError(RuntimeError):
     """An optimiser step left non-finite weights (a corrupt optimiser state or a diverging run)."""
 
 
-class DataError(InputError):
-    """A training or validation sample could not be read (the message names the file)."""
-
-
-class ReadErrors:
-    """Iterates ``loader``; a sample that cannot be read (the readers' ValueError / OSError name the file)
-    becomes a one-line DataError "WHAT: message"."""
-
-    def __init__(self, loader, what: str):
-        self.loader, self.what = loader, what
-
-    def __len__(self) -> int:
-        return len(self.loader)
-
-    def __iter__(self):
-        iterator = iter(self.loader)
-        while True:
-            try:
-                batch = next(iterator)
-            except StopIteration:
-                return
-            except (ValueError, OSError) as exc:
-                raise DataError(f"{self.what}: {one_line(exc)}") from exc
-            yield batch
-
-
-def one_line(exc: BaseException) -> str:
-    """The message of ``exc`` in one line; for an error re-raised from a DataLoader worker (whose message
-    is the worker's whole traceback) the original error's last line."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if not lines:
-        return type(exc).__name__
-    if len(lines) > 1 and "DataLoader worker" in lines[0]:
-        last = lines[-1]
-        name, _, message = last.partition(": ")
-        return message if message and name.replace(".", "").replace("_", "").isalnum() else last
-    return lines[0]
-
-
 class Trainer:
     """Builds data, network, optimiser and run folder from the options and trains.
 
@@ -217,7 +179,7 @@ class Trainer:
                 raise InputError(f"--resume {self.args.resume}: the checkpoint's network takes input "
                                  f"{net.modality!r}, not --input {self.args.input}")
         elif self.init_state is not None:
-            net = DepthCompletionNet.from_config(self.init_state["model_config"])
+            net = DepthCompletionNet.from_config(self.init_state["model_config"])  # with load_init_state's changes
             net.load_state_dict(self.init_state["model"])
         else:
             net = DepthCompletionNet(**model_kwargs(self.args, self.train_set))
@@ -697,8 +659,18 @@ class Trainer:
         return 130
 
 
-NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold",
-                   "scaffold_head": "scaffold_head"}
+def _record_network_options(args: Namespace, config: Mapping[str, Any]) -> None:
+    """The options of ``args`` set to the network of ``config`` (so that args.json says what was trained)."""
+    for option, key in {**NETWORK_OPTIONS, **FREE_NETWORK_OPTIONS, "pairs": "pairs", "maxpool": "maxpool",
+                        "activation": "activation"}.items():
+        setattr(args, option, config[key])
+    args.no_skip = not config["skip"]
+
+
+def check_resume_network(args: Namespace, explicit: set[str], state: Mapping[str, Any]) -> None:
+    """--resume continues the checkpoint's network: an explicit network option that disagrees is an InputError."""
+    config = DepthCompletionNet.from_config(state["model_config"]).to_config()
+    check_network_options(args, explicit, config, "--resume", args.resume)
 
 
 def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
@@ -714,12 +686,10 @@ def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
     if "model_config" not in state or "model" not in state:
         raise InputError(f"--init-from {args.init_from}: the checkpoint holds no network")
     config = DepthCompletionNet.from_config(state["model_config"]).to_config()
-    for option, key in NETWORK_OPTIONS.items():
-        if option in explicit and getattr(args, option) != config[key]:
-            flag = "--" + option.replace("_", "-")
-            raise InputError(f"{flag} {getattr(args, option)} disagrees with --init-from {args.init_from}, "
-                             f"whose network has {key} {config[key]!r}: omit {flag}")
-        setattr(args, option, config[key])
+    changes = check_network_options(args, explicit, config, "--init-from", args.init_from,
+                                    free=tuple(FREE_NETWORK_OPTIONS))
+    state = {**state, "model_config": {**config, **changes}}
+    _record_network_options(args, state["model_config"])
     if args.train_mode.endswith("photo") and "d" not in args.input:
         raise InputError(f"--train-mode {args.train_mode} needs sparse depth in the input, but the --init-from "
                          f"network takes {args.input!r}")
@@ -736,6 +706,8 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(f"--resume: {exc}") from None
         args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
+        if "model_config" in resume_state:
+            check_resume_network(args, options.explicit_options(argv), resume_state)
     ctx = helper.init_distributed(args.cpu)
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     trainer = None
@@ -792,7 +764,7 @@ def check_sync_bn(args: Namespace, ctx: helper.DistContext, explicit: set[str]) 
 
 
 def run_final_evaluation(checkpoint: Path, train_args: Namespace) -> int:
-    """--final-eval: evaluate the run's best checkpoint, with the nearest-neighbour baseline."""
+    """--final-eval: evaluate the run's best checkpoint beside the classical fills (--baselines)."""
     argv = ["--evaluate", str(checkpoint), "--baselines", "--no-progress"]
     if train_args.max_val_samples:
         argv += ["--max-val-samples", str(train_args.max_val_samples)]

@@ -138,6 +138,45 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path,
                           projection_cache_dir=None if proj_dir is None else str(proj_dir))
 
 
+class DataError(InputError):
+    """A training or validation sample could not be read (the message names the file)."""
+
+
+class ReadErrors:
+    """Iterates ``loader``; a sample that cannot be read (the readers' ValueError / OSError name the file)
+    becomes a one-line DataError "WHAT: message"."""
+
+    def __init__(self, loader, what: str):
+        self.loader, self.what = loader, what
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self):
+        iterator = iter(self.loader)
+        while True:
+            try:
+                batch = next(iterator)
+            except StopIteration:
+                return
+            except (ValueError, OSError) as exc:
+                raise DataError(f"{self.what}: {one_line(exc)}") from exc
+            yield batch
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` in one line; for an error re-raised from a DataLoader worker (whose message
+    is the worker's whole traceback) the original error's last line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if len(lines) > 1 and "DataLoader worker" in lines[0]:
+        last = lines[-1]
+        name, _, message = last.partition(": ")
+        return message if message and name.replace(".", "").replace("_", "").isalnum() else last
+    return lines[0]
+
+
 def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path, with_near: bool | None = None):
     """The dataset of ``split`` in --data-layout under ``data_folder`` (dataloaders.factory);
     ``with_near`` as in ``loader_config``."""
@@ -154,6 +193,15 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path,
             message = message.replace(setting, flag)
         hint = "" if "--drives" in message else LAYOUT_HINTS[args.data_layout]  # a drive list is not a layout
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {message}{hint}") from None
+    except ValueError as exc:  # a file that is there but unreadable (intrinsics, calibration): the readers name it
+        message = one_line(exc)
+        for setting, flag in CONFIG_FLAGS.items():
+            message = message.replace(setting, flag)
+        raise InputError(f"--data-folder {data_folder}: {message}") from None
+    try:
+        dataset.check_sparsify()
+    except ValueError as exc:
+        raise InputError(f"--{exc} (--data-folder {data_folder})") from None
     if config.crop_hw is not None:
         check_crop_fits(dataset, split)
     if config.train_crop_hw is not None and len(dataset):
@@ -205,6 +253,51 @@ LAYOUT_HINTS = {
     "folder": ("; --data-layout folder reads images/, sparse_depth/ and intrinsics.txt; KITTI data: "
                "--data-layout kitti or kitti_raw"),
 }
+
+
+NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold",
+                   "scaffold_head": "scaffold_head"}
+# Network options without weights of their own: a fine-tuning run (--init-from) may change them.
+FREE_NETWORK_OPTIONS = {"dropout": "dropout", "min_depth": "min_depth"}
+# The other options that shape the network: given explicitly, they must match the checkpoint's.
+SHAPE_OPTIONS = {"pairs": ("pairs",), "maxpool": ("maxpool",), "no_skip": ("skip",), "activation": ("activation",),
+                 "split": ("width", "depth_fraction"), "init_depth": ("init_depth",)}
+
+
+def check_network_options(args: Namespace, explicit: set[str], config: Mapping[str, Any], flag: str,
+                          checkpoint: Path, free: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The explicitly given network options against a checkpoint's ``model_config``.
+
+    Returns the changes of the options in ``free`` (config key -> value); any other explicit option that
+    disagrees with the checkpoint is an InputError naming it (it would otherwise be silently ignored).
+    """
+    for option, key in NETWORK_OPTIONS.items():
+        if option in explicit and getattr(args, option) != config[key]:
+            flag_name = "--" + option.replace("_", "-")
+            raise InputError(f"{flag_name} {getattr(args, option)} disagrees with {flag} {checkpoint}, whose "
+                             f"network has {key} {config[key]!r}: omit {flag_name}")
+    init_depth = getattr(args, "init_depth", 0.0)
+    wanted = model_kwargs(Namespace(**{**vars(args), "init_depth": 0.0 if init_depth == "auto" else init_depth}))
+    changes = {}
+    for option, key in FREE_NETWORK_OPTIONS.items():
+        if option in explicit and float(wanted[key]) != float(config[key]):
+            if option not in free:
+                raise InputError(f"--{option.replace('_', '-')} {getattr(args, option)} disagrees with {flag} "
+                                 f"{checkpoint}, whose network has {key} {config[key]!r}: omit it")
+            changes[key] = wanted[key]
+    for option, keys in SHAPE_OPTIONS.items():
+        if option not in explicit or (option == "init_depth" and init_depth == "auto"):
+            continue
+        if option == "init_depth" and flag != "--resume":
+            raise InputError(f"--init-depth sets the untrained network's output; {flag} {checkpoint} "
+                             "has trained weights: omit --init-depth")
+        differs = [key for key in keys if wanted[key] != config[key] and not (
+            isinstance(wanted[key], float) and abs(wanted[key] - float(config[key])) < 1e-9)]
+        if differs:
+            shown = ", ".join(f"{key} {config[key]!r}" for key in keys)
+            raise InputError(f"--{option.replace('_', '-')} disagrees with {flag} {checkpoint}, whose network has "
+                             f"{shown}: omit it")
+    return changes
 
 
 def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:

@@ -494,6 +494,13 @@ class FrameDataset(Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    def check_sparsify(self) -> None:
+        """Raise ValueError (naming the spec) if ``config.sparsify`` asks for more scan lines than the sensor
+        has, before any sample is read (it would otherwise fail on the first one, mid-run)."""
+        spec = self._sparsify
+        if spec is not None and spec.needs_beams and spec.count > self.n_beams_total:
+            raise ValueError(f"sparsify {spec}: the LiDAR of this data has only {self.n_beams_total} scan lines")
+
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch that seeds the per-sample random generators (>= 0)."""
         if epoch < 0:

@@ -25,10 +25,18 @@ KEYS = ("rmse", "mae", "irmse", "imae")
 
 
 def checkpoint_names(checkpoints: list[Path]) -> list[str]:
-    """Row names: the file stems, or "<folder>/<stem>" where two checkpoints share a stem (RUN_A/last.pth,
-    RUN_B/last.pth), so that no row overwrites another."""
-    stems = [path.stem for path in checkpoints]
-    return [f"{path.parent.name}/{path.stem}" if stems.count(path.stem) > 1 else path.stem for path in checkpoints]
+    """Row names: the file stems, or as many trailing path parts as make them distinct ("RUN_A/last",
+    "RUN_B/last"; the whole path if need be), so that no row overwrites another. The same file twice is
+    refused by ``main``."""
+    names = []
+    for path in checkpoints:
+        parts = path.with_suffix("").parts
+        for n_parts in range(1, len(parts) + 1):
+            name = "/".join(parts[-n_parts:])
+            if sum("/".join(other.with_suffix("").parts[-n_parts:]) == name for other in checkpoints) == 1:
+                break
+        names.append(name)
+    return names
 
 
 def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads: int,
@@ -39,17 +47,19 @@ def evaluate_split(checkpoints: list[Path], data_folder: Path, val: str, threads
 
     import options
     from evaluate import evaluate_loader
-    from wiring import build_dataset, load_model, make_loader
+    from wiring import ReadErrors, build_dataset, check_keep_lidar, load_model, make_loader
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     results = {}
     names = checkpoint_names(checkpoints)
     for index, path in enumerate(checkpoints):
         net, _ = load_model(path, device)
+        if keep_lidar:
+            check_keep_lidar(options.parse_args(["--evaluate", str(path), "--keep-lidar"]), net.modality)
         args = options.parse_args(["--evaluate", str(path), "--data-folder", str(data_folder), "--val", val,
                                    "-w", "0", "-b", "1"])
         dataset = build_dataset(args, SPLITS[val], net.modality, data_folder)
-        loader = make_loader(dataset, 1, args, device)
+        loader = ReadErrors(make_loader(dataset, 1, args, device), f"{SPLITS[val]} sample")
         # the fills once, in the last pass: with keep_lidar it also scores IP-Basic with the LiDAR kept
         out = evaluate_loader(net, loader, device, baselines=index == 0 and not keep_lidar)
         results[names[index]] = out["model"]["gt"]
@@ -90,10 +100,19 @@ def add_frame_options(parser: argparse.ArgumentParser, out_stem: str) -> None:
 
 
 def parse_frame_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
-    """Parse ``argv``; a missing --data-folder is refused in one line (rc 2) before any work starts."""
+    """Parse ``argv``; a missing --data-folder, --threads < 1 and an --out that cannot be written are refused
+    in one line (rc 2) before any work starts."""
     args = parser.parse_args(argv)
     if not args.data_folder.is_dir():
         parser.error(f"--data-folder {args.data_folder}: no such folder")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.out is not None:
+        import helper
+        try:
+            helper.check_writable(args.out)
+        except helper.WriteError as exc:
+            parser.error(f"--out: {exc}")
     return args
 
 
@@ -108,8 +127,16 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.checkpoints:
         if not path.is_file():
             parser.error(f"checkpoint {path}: no such file")
-    results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads, args.keep_lidar)
-               for val in args.splits}
+    resolved = [path.resolve() for path in args.checkpoints]
+    for path in args.checkpoints:
+        if resolved.count(path.resolve()) > 1:
+            parser.error(f"checkpoint {path} is given twice")
+    from wiring import InputError
+    try:
+        results = {val: evaluate_split(args.checkpoints, args.data_folder, val, args.threads, args.keep_lidar)
+                   for val in args.splits}
+    except InputError as exc:
+        parser.error(str(exc))
     text = table(results)
     print(text)
     if args.out is not None:

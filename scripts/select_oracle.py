@@ -49,12 +49,15 @@ def score_split(data_folder: Path, val: str) -> dict[str, dict]:
     from evaluate_real import SPLITS
     from metrics import MetricAccumulator
     from scaffold import local_candidates, scaffold_fill
-    from wiring import build_dataset
+    from wiring import InputError, build_dataset, one_line
     args = options.parse_args(["--data-folder", str(data_folder), "--val", val, "-i", "d", "-w", "0"])
     dataset = build_dataset(args, SPLITS[val], "d", data_folder)
     accumulators = {name: MetricAccumulator() for name in PREDICTORS}
     for index in range(len(dataset)):
-        sample = dataset[index]
+        try:
+            sample = dataset[index]
+        except (ValueError, OSError) as exc:  # the readers name the file
+            raise InputError(f"{SPLITS[val]} sample: {one_line(exc)}") from None
         sparse, gt = sample["d"][None].float(), sample["gt"][None].float()
         fill = scaffold_fill(sparse, "ipbasic")
         candidates = local_candidates(sparse, fill)

@@ -16,7 +16,8 @@ if __package__ in (None, ""):
 
 from dataloaders.calibration import image_size, velo_to_image  # noqa: E402
 from dataloaders.depth_io import write_depth_png  # noqa: E402
-from dataloaders.velodyne import load_velodyne_bin, project_velodyne  # noqa: E402
+from dataloaders.velodyne import VELODYNE_POINT_BYTES, load_velodyne_bin, project_velodyne  # noqa: E402
+from helper import check_writable  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -44,19 +45,32 @@ def list_scans(bin_arg: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Bad input (a missing or malformed scan, calibration file or camera, an --out that cannot be written)
+    is one line naming it, rc 2; scans, calibration and --out are all checked before the first PNG is written."""
     args = parse_args(argv)
-    scans = list_scans(args.bin)
-    cam_to_cam = args.calib_dir / "calib_cam_to_cam.txt"
-    velo_to_cam = args.calib_dir / "calib_velo_to_cam.txt"
-    P = velo_to_image(cam_to_cam, velo_to_cam, args.camera)
-    image_hw = tuple(args.image_hw) if args.image_hw else image_size(cam_to_cam, args.camera)
-    for scan in scans:
-        depth = project_velodyne(load_velodyne_bin(scan), P, image_hw)
-        out_path = args.out / f"{scan.stem}.png"
-        write_depth_png(out_path, depth)
-        valid = depth > 0
-        print(f"{out_path}: {int(valid.sum())} valid pixels ({100.0 * valid.mean():.2f} %), "
-              f"depth {depth[valid].min() if valid.any() else 0:.2f}-{depth.max():.2f} m")
+    try:
+        scans = list_scans(args.bin)
+        cam_to_cam = args.calib_dir / "calib_cam_to_cam.txt"
+        velo_to_cam = args.calib_dir / "calib_velo_to_cam.txt"
+        P = velo_to_image(cam_to_cam, velo_to_cam, args.camera)
+        image_hw = tuple(args.image_hw) if args.image_hw else image_size(cam_to_cam, args.camera)
+        if min(image_hw) < 1:
+            raise ValueError(f"--image-hw must be >= 1, got {list(image_hw)}")
+        for scan in scans:  # the sizes only: a truncated scan stops here, not halfway through the folder
+            if scan.stat().st_size % VELODYNE_POINT_BYTES:
+                load_velodyne_bin(scan)  # raises, naming the file
+        check_writable(args.out)
+        for scan in scans:
+            depth = project_velodyne(load_velodyne_bin(scan), P, image_hw)
+            out_path = args.out / f"{scan.stem}.png"
+            write_depth_png(out_path, depth)
+            valid = depth > 0
+            print(f"{out_path}: {int(valid.sum())} valid pixels ({100.0 * valid.mean():.2f} %), "
+                  f"depth {depth[valid].min() if valid.any() else 0:.2f}-{depth.max():.2f} m")
+    except (OSError, ValueError, KeyError) as exc:  # WriteError is an OSError
+        print(f"velodyne_to_depth.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+              file=sys.stderr)
+        return 2
     return 0
 
 

@@ -91,6 +91,15 @@ def test_masked_loss_gradient_only_on_valid_pixels_and_shape_check():
         MaskedL1Loss()(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2, 3))
 
 
+@pytest.mark.parametrize("criterion", [MaskedMSELoss(), MaskedL1Loss(), MaskedBerHuLoss()])
+def test_masked_losses_ignore_a_non_finite_prediction_where_there_is_no_target(criterion):
+    """An overflowing output off the GT pixels must not poison the step: a finite loss and a finite gradient."""
+    pred = torch.tensor([[[[1.0, float("inf"), float("nan")]]]], requires_grad=True)
+    loss = criterion(pred, torch.tensor([[[[2.0, 0.0, 0.0]]]]))
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pred.grad).all() and pred.grad[0, 0, 0, 1:].eq(0).all()
+
+
 # --------------------------------------------------------------------------- smoothness
 
 def test_second_order_smoothness_of_ramp_and_quadratic():

@@ -536,6 +536,137 @@ def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
     assert exit_info.value.code == 2 and "--color-bar is only used with --predict" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--evaluate", "x.pth", "--test", "--baselines"], "--baselines scores the classical fills against the GT"),
+    (["--evaluate", "x.pth", "--test", "--max-val-samples", "3"], "--max-val-samples would leave frames out"),
+    (["--ply-max-depth", "40"], "--ply-max-depth is only used with --predict"),
+    (["--drop-loss", "dropped"], "--drop-loss dropped scores the points hidden by --drop-input-points"),
+])
+def test_options_that_would_be_silently_ignored_are_refused(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        options.parse_args(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_photometric_switches_without_a_photometric_term_warn():
+    with pytest.warns(UserWarning, match="--photo-ssim, --photo-automask has no effect with --train-mode dense"):
+        options.parse_args(["-m", "dense", "--photo-ssim", "--photo-automask"])
+    args = options.parse_args(["-m", "dense", "--drop-input-points", "0.3", "--drop-loss", "dropped"])
+    assert args.drop_loss == "dropped"
+
+
+def test_predict_honours_amp_and_channels_last(tmp_path, capsys):
+    """--amp / --channels-last were accepted by --predict and ignored: bf16 now changes the result a little."""
+    torch.manual_seed(0)
+    net = DepthCompletionNet("d", 18, width=8, init_std=0.1)
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    sparse = np.zeros((24, 40), np.float32)
+    sparse[::4, ::3] = 12.0
+    write_depth_png(tmp_path / "a_lidar.png", sparse)
+    depths = []
+    for name, extra in (("plain", []), ("bf16", ["--amp", "bf16", "--channels-last"])):
+        assert main.main(["--predict", str(ckpt), "--sparse", str(tmp_path / "a_lidar.png"), "--out",
+                          str(tmp_path / name), "--cpu", *extra]) == 0
+        depths.append(read_depth_png(tmp_path / name / "a_lidar_depth.png"))
+    assert not np.array_equal(*depths) and np.abs(depths[0] - depths[1]).max() < 0.05 * depths[0].max()
+    capsys.readouterr()
+    assert main.main(["--predict", str(ckpt), "--sparse", str(tmp_path / "a_lidar.png"), "--out",
+                      str(tmp_path / "fp16"), "--cpu", "--amp", "fp16"]) == 2
+    assert "--amp fp16 needs CUDA" in capsys.readouterr().err and not (tmp_path / "fp16").exists()
+
+
+def test_evaluate_bad_data_and_output_folders_are_one_line_errors(tiny_root, tmp_path, capsys):
+    """A corrupt data file (8-bit GT, truncated LiDAR PNG, garbage intrinsics) and an output path that is a file
+    stop --evaluate with one line naming it (rc 2), the output folders before the evaluation runs."""
+    import shutil
+    net = DepthCompletionNet("d", 18, width=8, scaffold="ipbasic")
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    selection = "depth_selection/val_selection_cropped"
+    base = ["--evaluate", str(ckpt), "--no-progress", "--cpu", "-w", "0", "--eval-out", str(tmp_path / "ev")]
+    cases = {"gt": ("groundtruth_depth", lambda f: write_rgb(f, np.zeros((8, 8, 3), np.uint8)), "must be 16-bit"),
+             "lidar": ("velodyne_raw", lambda f: f.write_bytes(f.read_bytes()[:40]), "cannot decode depth PNG"),
+             "K": ("intrinsics", lambda f: f.write_text("garbage 1 2"), "intrinsics must be 9 numbers")}
+    for name, (folder, damage, message) in cases.items():
+        root = tmp_path / name
+        shutil.copytree(tiny_root, root)
+        victim = sorted((root / selection / folder).iterdir())[-1]
+        damage(victim)
+        capsys.readouterr()
+        assert main.main(base + ["--data-folder", str(root)]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert message in err and victim.name in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep me")
+    for flag in ("--eval-out", "--save-pred"):
+        assert main.main(base + ["--data-folder", str(tiny_root), flag, str(a_file)]) == 2
+        captured = capsys.readouterr()
+        assert f"cannot write in {a_file}" in captured.err and "evaluating" not in captured.out
+    assert a_file.read_text() == "keep me"
+
+
+def test_predict_and_evaluate_refuse_the_options_they_would_ignore(tiny_root, tmp_path, capsys):
+    """A network option that disagrees with the checkpoint, or a dataset / training option with --predict, was
+    accepted and ignored; now one line names it (rc 2) before anything is written."""
+    net = DepthCompletionNet("d", 18, width=8, scaffold="ipbasic")
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    sparse = np.zeros((24, 40), np.float32)
+    sparse[::4, ::3] = 12.0
+    write_depth_png(tmp_path / "a_lidar.png", sparse)
+    predict_argv = ["--predict", str(ckpt), "--sparse", str(tmp_path / "a_lidar.png"), "--out", str(tmp_path / "out"),
+                    "--cpu"]
+    for extra, message in ((["-i", "rgbd"], "--input rgbd disagrees with --predict"),
+                           (["--width", "16"], "--width 16 disagrees with --predict"),
+                           (["--scaffold", "none"], "--scaffold none disagrees"),
+                           (["--min-depth", "5"], "--min-depth 5.0 disagrees"),
+                           (["--data-folder", str(tiny_root)], "--data-folder is not used by --predict"),
+                           (["--resume", str(ckpt)], "--resume is not used by --predict")):
+        assert main.main(predict_argv + extra) == 2, extra
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    assert main.main(predict_argv + ["--width", "8", "-i", "d", "--layers", "18"]) == 0  # agreeing: fine
+    evaluate_argv = ["--evaluate", str(ckpt), "--data-folder", str(tiny_root), "--cpu", "--no-progress", "-w", "0",
+                     "--eval-out", str(tmp_path / "ev")]
+    assert main.main(evaluate_argv + ["--width", "64"]) == 2
+    assert "--width 64 disagrees with --evaluate" in capsys.readouterr().err and not (tmp_path / "ev").exists()
+
+
+def test_predict_refuses_unpaired_lidar_and_a_calibration_of_another_image_size(tmp_path, capsys):
+    net = DepthCompletionNet("d", 18, width=8, scaffold="ipbasic")
+    ckpt = tmp_path / "net.pth"
+    helper.save_checkpoint(ckpt, {"model": net.state_dict(), "model_config": net.to_config()})
+    rgb, lidar = tmp_path / "rgb", tmp_path / "lidar"
+    rgb.mkdir()
+    lidar.mkdir()
+    sparse = np.zeros((24, 40), np.float32)
+    sparse[::4, ::3] = 12.0
+    for name in ("a", "b"):
+        write_rgb(rgb / f"{name}.png", np.full((24, 40, 3), 90, np.uint8))
+        write_depth_png(lidar / f"{name}.png", sparse)
+    write_depth_png(lidar / "c.png", sparse)  # no image: it used to be left out without a word
+    argv = ["--predict", str(ckpt), "--rgb", str(rgb), "--sparse", str(lidar), "--out", str(tmp_path / "out"), "--cpu"]
+    assert main.main(argv) == 2
+    assert f"--sparse {lidar / 'c.png'} has no image with the same name" in capsys.readouterr().err
+    (lidar / "c.png").unlink()
+    assert main.main(["--predict", str(ckpt), "--rgb", str(lidar / "a.png"), "--sparse", str(lidar / "b.png"),
+                      "--out", str(tmp_path / "out"), "--cpu"]) == 2  # the two mixed up
+    assert "a depth map rather than a camera image" in capsys.readouterr().err
+    from dataloaders.calibration import write_cam_to_cam
+    K = np.array([[30.0, 0, 20], [0, 30, 12], [0, 0, 1]])
+    calib = tmp_path / "calib_cam_to_cam.txt"
+    write_cam_to_cam(calib, {2: np.hstack([K, np.zeros((3, 1))])}, (48, 80))  # the uncropped image: 48 x 80
+    assert main.main(argv + ["--intrinsics", str(calib), "--camera", "image_02"]) == 2
+    assert "its image_02 image is 48x80 (S_rect), but" in capsys.readouterr().err
+    write_cam_to_cam(calib, {2: np.hstack([K, np.zeros((3, 1))])}, (24, 40))
+    write_depth_png(lidar / "b.png", np.zeros((24, 40), np.float32))
+    assert main.main(argv + ["--intrinsics", str(calib), "--camera", "image_02"]) == 0
+    captured = capsys.readouterr()
+    assert f"warning: {lidar / 'b.png'} holds no LiDAR point" in captured.err
+    assert (tmp_path / "out" / "a.ply").is_file() and (tmp_path / "out" / "b_depth.png").is_file()
+
+
 def test_comparison_grid_has_titles_and_a_colour_bar_in_metres():
     rows = [{"rgb": torch.full((3, 32, 96), 128.0), "d": torch.zeros(1, 32, 96),
              "pred": torch.full((1, 32, 96), 5.0), "gt": None}]
@@ -573,6 +704,32 @@ def test_a_crop_larger_than_the_images_is_refused_before_training(tiny_root, tmp
     err = capsys.readouterr().err
     assert "--crop 40 64: the select image" in err and "is 32 x 128 pixels" in err
     assert not (results / "big" / "last.pth").exists()
+
+
+def test_final_eval_scores_the_split_and_the_thinned_lidar_that_val_csv_scored(tiny_root, tmp_path, capsys):
+    """A run validated on --val full with --sparsify: --final-eval and a plain --evaluate score the same frames
+    with the same thinned LiDAR (they used to score the selection with the whole scan)."""
+    results = tmp_path / "results"
+    assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
+                               "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--val", "full",
+                               "--sparsify", "beams:4", "--scaffold", "ipbasic", "--no-tensorboard", "--run-name", "thin",
+                               "--final-eval")) == 0
+    run = results / "thin"
+    val_rmse = float(helper.CsvLog(run / "val.csv").read()[-1]["rmse"])
+    record = json.loads((run / "eval_best_val.json").read_text())
+    assert record["split"] == "val" and record["results"]["model"]["gt"]["rmse"] == pytest.approx(val_rmse, rel=1e-4)
+    assert not (run / "eval_best_select.json").exists()
+    capsys.readouterr()
+    evaluate_argv = ["--evaluate", str(run / "best.pth"), "-w", "0", "--no-progress", "--cpu", "--max-val-samples", "2"]
+    assert main.main(evaluate_argv + ["--sparsify", "beams:16"]) == 0  # given explicitly: wins (all 16 lines)
+    assert json.loads((run / "eval_best_val.json").read_text())["results"]["model"]["gt"]["rmse"] != \
+        pytest.approx(val_rmse, rel=1e-4)
+    capsys.readouterr()
+    before = (run / "eval_best_val.json").read_text()
+    assert main.main(evaluate_argv + ["--sparsify", "beams:64"]) == 2  # more lines than the tiny world's LiDAR
+    err = capsys.readouterr().err
+    assert "--sparsify beams:64: the LiDAR of this data has only 16 scan lines" in err and "Traceback" not in err
+    assert (run / "eval_best_val.json").read_text() == before
 
 
 def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):

@@ -296,6 +296,17 @@ def test_autocast_bf16_cpu_returns_float32():
     assert (out - ref).abs().mean() < 0.1 * ref.abs().mean()
 
 
+def test_autocast_bf16_leaves_the_paper_networks_depth_at_float32_precision():
+    """The last conv runs in float32 under autocast: bf16's 8 significant bits would round depths beyond
+    25 m to 20-40 cm steps (about 350 distinct values in a map instead of thousands)."""
+    net = _net_with_spread_output().eval()
+    batch = make_batch(height=16, width=32)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        raw = net.raw_output(batch)
+    assert raw.dtype == torch.float32
+    assert not torch.equal(raw, raw.to(torch.bfloat16).float())  # not bf16 values cast up
+
+
 # ------------------------------------------------------------------ config round trip
 def test_from_config_round_trip():
     net = DepthCompletionNet("gd", layers=18, width=16, depth_fraction=0.5, skip=False, pairs=4,

@@ -203,7 +203,10 @@ def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch,
         if program == "scripts/make_generic_folder.py":
             code = make_generic_folder.main(args + ["--synthetic-root", str(tiny_set)])
         elif "--evaluate" in args or "--predict" in args:
-            code = main.main(args + (["--cpu"] if "--predict" in args else TINY_EVALUATION))
+            tiny = ["--cpu"] if "--predict" in args else TINY_EVALUATION
+            if "--test" in args:  # a submission holds every test frame: no --max-val-samples
+                tiny = [token for token in tiny if token not in ("--max-val-samples", "2")]
+            code = main.main(args + tiny)
         else:
             data = [] if "--data-folder" in args else ["--data-folder", str(tiny_set)]
             code = main.main(args + data + TINY_TRAINING)

@@ -88,3 +88,24 @@ def test_checkpoints_sharing_a_stem_get_their_own_rows():
     import evaluate_real
     names = evaluate_real.checkpoint_names([Path("runs/a/last.pth"), Path("runs/b/last.pth"), Path("x/best.pth")])
     assert names == ["a/last", "b/last", "best"]
+    deeper = [Path("w/ck/best.pth"), Path("x/ck/best.pth"), Path("y/best.pth")]  # the parents' names coincide too
+    assert evaluate_real.checkpoint_names(deeper) == ["w/ck/best", "x/ck/best", "y/best"]
+
+
+def test_evaluate_real_refuses_bad_input_in_one_line_before_scoring(tmp_path, capsys):
+    """Without the real frames too: the script checks its arguments before any frame is read."""
+    import evaluate_real
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    shipped = str(REPO / "checkpoints" / "synthetic_kitti_scale_d_select.pth")
+    for argv, message in (([shipped, "--data-folder", str(frames), "--out", str(a_file)], "--out: cannot write in"),
+                          ([shipped, "--data-folder", str(frames), "--threads", "0"], "--threads must be >= 1"),
+                          ([shipped, shipped, "--data-folder", str(frames)], "is given twice"),
+                          ([str(a_file), "--data-folder", str(frames)], "cannot read checkpoint"),
+                          ([shipped, "--data-folder", str(frames)], "--data-folder")):
+        with pytest.raises(SystemExit) as exit_info:
+            evaluate_real.main(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err and "Traceback" not in err, argv

@@ -186,6 +186,24 @@ def test_scaffold_run_evaluate_predict_and_fine_tune_from_its_weights(tiny_root,
 
     assert main.main(tiny_args(tiny_root, result_dir, "--init-from", str(best), "-i", "rgbd")) == 2
     assert "--input rgbd disagrees with --init-from" in capsys.readouterr().err
+    for extra, message in ((["--pairs", "3"], "--pairs disagrees with --init-from"),
+                           (["--maxpool"], "--maxpool disagrees with --init-from"),
+                           (["--activation", "relu"], "--activation disagrees with --init-from"),
+                           (["--init-depth", "5"], "omit --init-depth")):  # once silently ignored
+        assert main.main(tiny_args(tiny_root, result_dir, "--init-from", str(best), *extra)) == 2, extra
+        assert message in capsys.readouterr().err
+    # weight-free options may change in a fine-tuning run, and the run's network and args.json say so
+    assert main.main(tune[:-1] + ["tune_dropout", "--dropout", "0.3", "--min-depth", "2", "--activation", "leaky",
+                                  "--pairs", "5"]) == 0
+    assert load_checkpoint(result_dir / "tune_dropout" / "last.pth")["model_config"]["dropout"] == 0.3
+    assert load_checkpoint(result_dir / "tune_dropout" / "last.pth")["model_config"]["min_depth"] == 2.0
+    assert json.loads((result_dir / "tune_dropout" / "args.json").read_text())["dropout"] == 0.3
+    assert load_checkpoint(result_dir / "tune" / "last.pth")["model_config"]["dropout"] == 0.0
+    # --resume continues the checkpoint's network: a disagreeing network option is refused, not ignored
+    assert main.main(["--resume", str(result_dir / "tune" / "last.pth"), "--pairs", "2", "--no-progress"]) == 2
+    assert "--pairs disagrees with --resume" in capsys.readouterr().err
+    assert main.main(["--resume", str(result_dir / "tune" / "last.pth"), "--dropout", "0.5", "--no-progress"]) == 2
+    assert "--dropout 0.5 disagrees with --resume" in capsys.readouterr().err
     assert main.main(tiny_args(tiny_root, result_dir, "--init-from", str(tmp_path / "none.pth"))) == 2
     with pytest.raises(SystemExit) as exit_info:
         main.main(tiny_args(tiny_root, result_dir, "-i", "rgb", "--scaffold", "nearest"))
@@ -208,6 +226,9 @@ def test_keep_lidar_keeps_the_points_in_view_and_not_those_seen_through():
     assert (out == 9.0).sum() == 20 * 30 - 2 and (sparse[0, 0, 5, 7] == 25.0)  # the input is untouched
     with pytest.raises(ValueError, match="same shape"):
         keep_lidar_depths(pred[..., :10], sparse)
+    sparse[0, 0, 10, 2], sparse[0, 0, 18, 28], sparse[0, 0, 2, 27] = float("nan"), float("inf"), -3.0
+    out = keep_lidar_depths(pred, sparse)  # a corrupt point keeps the prediction, as the fill ignores it
+    assert torch.isfinite(out).all() and out[0, 0, 10, 2] == out[0, 0, 18, 28] == out[0, 0, 2, 27] == 9.0
 
 
 def test_keep_lidar_in_evaluate_and_predict(tiny_root, tmp_path, capsys):

@@ -6,7 +6,7 @@ from dataloaders.calibration import image_size, velo_to_image
 from dataloaders.depth_io import read_depth_png
 from dataloaders.velodyne import load_velodyne_bin, project_velodyne
 from scripts import velodyne_to_depth
-from tests.conftest import realdata
+from tests.conftest import REALDATA, realdata
 
 K = np.array([[100.0, 0.0, 20.0], [0.0, 100.0, 10.0], [0.0, 0.0, 1.0]])
 P_IDENTITY = K @ np.hstack([np.eye(3), np.zeros((3, 1))])  # Velodyne frame = camera frame
@@ -124,10 +124,32 @@ def test_cli_writes_velodyne_raw_pngs(tmp_path):
     assert read_depth_png(small / "0000000000.png").shape == (200, 600)
 
 
-def test_cli_bad_bin_argument(tmp_path):
-    with pytest.raises(FileNotFoundError, match="--bin"):
-        velodyne_to_depth.main(["--bin", str(tmp_path / "nope"), "--calib-dir", str(tmp_path),
-                                "--out", str(tmp_path / "o")])
+def test_cli_bad_input_is_one_line_rc2_before_any_png(tmp_path, capsys):
+    """Every bad input: one line naming it, rc 2 (it used to be a traceback), and no PNG written first."""
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "0000000000.bin").write_bytes(np.zeros((10, 4), "<f4").tobytes())
+    (scans / "0000000001.bin").write_bytes(b"\0" * 17)  # truncated: the second of the folder
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    out = tmp_path / "out"
+    cases = [(["--bin", str(tmp_path / "nope"), "--calib-dir", str(calib)], "--bin"),
+             (["--bin", str(scans), "--calib-dir", str(calib)], "calib_cam_to_cam.txt")]
+    good_calib = REALDATA / "packnet_kitti_tiny" / "2011_09_26"
+    if good_calib.is_dir():  # the same-day calibration of ../shared (absent from users' clones)
+        cases += [(["--bin", str(scans), "--calib-dir", str(good_calib)], "0000000001.bin: size 17 bytes"),
+                  (["--bin", str(scans / "0000000000.bin"), "--calib-dir", str(good_calib), "--camera", "image_05"],
+                   "P_rect_05"),
+                  (["--bin", str(scans / "0000000000.bin"), "--calib-dir", str(good_calib), "--out", str(a_file)],
+                   "cannot write in")]
+    for argv, message in cases:
+        argv = argv if "--out" in argv else argv + ["--out", str(out)]
+        assert velodyne_to_depth.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("velodyne_to_depth.py: error:") and message in err and len(err.splitlines()) == 1
+        assert not out.exists() or not list(out.iterdir())
 
 
 def test_matches_synthetic_generator_velodyne_raw(tmp_path):
