@@ -483,8 +483,10 @@ class DepthCompletionLoss(nn.Module):
         if sparse_outlier_removal:  # validate the settings now rather than at the first batch
             remove_sparse_outliers(torch.zeros(1, 1, 1, 1), outlier_kernel, outlier_threshold)
 
-    def _depth_target(self, batch: Mapping) -> torch.Tensor | None:
-        """The supervision depth (``N x 1 x H x W`` metres) of this mode, or None for ``photo``."""
+    def _supervision(self, batch: Mapping) -> torch.Tensor | None:
+        """The depth this mode is supervised with (``N x 1 x H x W`` metres, 0 = none), or None for ``photo``:
+        the GT, or the whole LiDAR scan (see-through points removed with ``sparse_outlier_removal``). The
+        photometric term skips its pixels."""
         mode = self.train_mode
         if mode in ("dense", "dense+photo"):
             return _require(batch, "gt", mode)
@@ -495,7 +497,16 @@ class DepthCompletionLoss(nn.Module):
             return d
         return None
 
-    def _photometric(self, pred: torch.Tensor, batch: Mapping, target: torch.Tensor | None) -> torch.Tensor:
+    @staticmethod
+    def _depth_target(supervision: torch.Tensor | None, batch: Mapping) -> torch.Tensor | None:
+        """The depth the depth loss scores: ``supervision``, or with ``batch["d_hidden"]`` (``N x 1 x H x W``
+        bool, --drop-loss dropped) only its points hidden from the network's input."""
+        hidden = batch.get("d_hidden")
+        if supervision is None or hidden is None:
+            return supervision
+        return torch.where(hidden, supervision, torch.zeros_like(supervision))
+
+    def _photometric(self, pred: torch.Tensor, batch: Mapping, supervision: torch.Tensor | None) -> torch.Tensor:
         mode = self.train_mode
         nears = [_require(batch, "rgb_near", mode)]
         poses = [_require(batch, "pose", mode)]
@@ -504,7 +515,7 @@ class DepthCompletionLoss(nn.Module):
             nears.append(_require(batch, "rgb_near2", mode + " with photo_min_reproj"))
             poses.append(_require(batch, "pose2", mode + " with photo_min_reproj"))
             flags.append(batch.get("pose_valid2"))
-        mask = None if target is None else (target <= 0)
+        mask = None if supervision is None else (supervision <= 0)
         region_above = self.photo_region == "above-lidar"
         exempt_above = self.photometric.automask and self.photo_automask_region == "lidar-view"
         above = None
@@ -524,12 +535,13 @@ class DepthCompletionLoss(nn.Module):
             (total scalar tensor, {"depth", "photo", "smooth", "total"} as floats; unused terms are 0).
         """
         zero = zero_with_grad(pred)
-        target = self._depth_target(batch)
+        supervision = self._supervision(batch)
+        target = self._depth_target(supervision, batch)
         depth_loss = self.depth_criterion(pred, target) if target is not None else zero
         photo = smooth = zero
         if "photo" in self.train_mode:
             if self.w_photo > 0:
-                photo = self._photometric(pred, batch, target)
+                photo = self._photometric(pred, batch, supervision)
             if self.w_smooth > 0:
                 smooth = (self.smoothness(pred) if self.smooth_kind == "second"
                           else self.smoothness(pred, _require(batch, "rgb", self.train_mode)))

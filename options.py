@@ -411,6 +411,8 @@ def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]
     """
     merged = argparse.Namespace(**vars(args))
     path_options = {a.dest for a in build_parser()._actions if a.type is Path}
+    if "loss_preset" in explicit:  # a preset given again sets all its switches, as it would in a new run
+        explicit = explicit | {name for preset in LOSS_PRESETS.values() for name in preset}
     for name, value in saved.items():
         if name in explicit or name in NOT_INHERITED or not hasattr(merged, name):
             continue
@@ -488,6 +490,7 @@ def check_layout(args: argparse.Namespace) -> None:
 
 
 PHOTO_SWITCHES = ("photo_ssim", "photo_min_reproj", "photo_automask")
+PHOTO_VALUE_DEFAULTS = {"photo_region": "all", "photo_min_parallax": 0.0, "photo_automask_region": "all"}
 
 
 def apply_loss_preset(args: argparse.Namespace) -> None:
@@ -501,10 +504,14 @@ def apply_loss_preset(args: argparse.Namespace) -> None:
     training = args.evaluate is None and args.predict is None
     if training and not args.train_mode.endswith("photo"):
         unused = [name for name in PHOTO_SWITCHES if getattr(args, name)]
+        unused += [name for name, default in PHOTO_VALUE_DEFAULTS.items() if getattr(args, name) != default]
         if unused:
             warnings.warn(f"{', '.join('--' + name.replace('_', '-') for name in unused)} has no effect with "
                           f"--train-mode {args.train_mode}: only the photometric modes (photo, sparse+photo, "
                           "dense+photo) have a photometric term", stacklevel=4)
+    if training and args.sparse_outlier_removal and args.train_mode not in ("sparse", "sparse+photo"):
+        warnings.warn(f"--sparse-outlier-removal has no effect with --train-mode {args.train_mode}: it cleans the "
+                      "LiDAR target of the sparse modes (sparse, sparse+photo)", stacklevel=4)
     for name, value in preset.items():
         if isinstance(value, bool):
             setattr(args, name, getattr(args, name) or value)
@@ -574,6 +581,9 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
+    if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo"):
+        raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or sparse+photo, "
+                         f"not -m {args.train_mode}")
     if args.drop_loss != "all" and args.drop_input_points == 0:
         raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
                          "none are hidden: give --drop-input-points F > 0")

@@ -203,10 +203,17 @@ class Trainer:
 
     def _set_epoch_position(self, epoch: int, batch_in_epoch: int = 0) -> None:
         self.epoch, self.batch_in_epoch = epoch, batch_in_epoch
+        scheduler = self.scheduler
+        if epoch < scheduler.last_epoch:  # --start-epoch back on --resume: the schedule goes back too
+            scheduler.last_epoch = epoch
+            lrs = [base * scheduler.gamma ** (epoch // scheduler.step_size) for base in scheduler.base_lrs]
+            for group, lr in zip(self.optimizer.param_groups, lrs):
+                group["lr"] = lr
+            scheduler._last_lr = lrs  # what get_last_lr() reports
         with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()": intended here
             warnings.simplefilter("ignore")
-            for _ in range(epoch - self.scheduler.last_epoch):
-                self.scheduler.step()
+            for _ in range(epoch - scheduler.last_epoch):
+                scheduler.step()
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         """Network, optimiser, scheduler, scaler, RNG and position from a checkpoint."""
@@ -222,6 +229,13 @@ class Trainer:
             self.scaler.load_state_dict(state["scaler"])
         self.global_step = int(state["step"])
         self.best = state.get("best")
+        if self.best is not None and self.best.get("metric", self.args.rank_metric) != self.args.rank_metric:
+            # another --rank-metric: its values are not comparable with the old best's, so the next
+            # validation becomes best.pth (the old one is replaced then, not before)
+            if self.ctx.is_main:
+                print(f"--rank-metric {self.args.rank_metric} replaces {self.best['metric']}: the next validated "
+                      "epoch becomes best.pth", flush=True)
+            self.best = None
         self.vis_max_depth = self.vis_max_depth or state.get("vis_max_depth")
         if self.args.start_epoch is not None:
             self._set_epoch_position(self.args.start_epoch)
@@ -245,6 +259,13 @@ class Trainer:
         batch size (InputError otherwise, before any training)."""
         saved_n, saved_b = state.get("n_train_samples"), state.get("args", {}).get("batch_size")
         now_n, now_b = len(self.train_set), self.args.batch_size
+        saved_seed = state.get("args", {}).get("seed")
+        if saved_seed is not None and saved_seed != self.args.seed:  # the sample order follows the seed
+            raise InputError(
+                f"--resume {self.args.resume}: it stopped {self.batch_in_epoch} steps into epoch {self.epoch} with "
+                f"--seed {saved_seed}, and the order of that epoch's samples follows the seed, so with --seed "
+                f"{self.args.seed} the rest of it would skip the wrong samples: resume with --seed {saved_seed}, "
+                f"or add --start-epoch {self.epoch} to train that epoch again from its start")
         if (saved_n is None or saved_n == now_n) and (saved_b is None or saved_b == now_b):
             return
         raise InputError(
@@ -453,8 +474,8 @@ class Trainer:
         if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
             inputs = drop_input_points(batch, self.args.drop_input_points,
                                        getattr(self.args, "drop_input_sampling", "fixed"))
-            if getattr(self.args, "drop_loss", "all") == "dropped":  # score only the hidden points
-                targets = {**batch, "d": torch.where(inputs["d"] > 0, torch.zeros_like(batch["d"]), batch["d"])}
+            if getattr(self.args, "drop_loss", "all") == "dropped":  # the depth loss scores the hidden points only
+                targets = {**batch, "d_hidden": (inputs["d"] <= 0) & (batch["d"] > 0)}
         with autocast(self.device, self.amp_dtype):
             pred = self.model(model_inputs(inputs, self.net.modality))
         pred = pred.float()

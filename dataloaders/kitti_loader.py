@@ -275,6 +275,12 @@ def _list_raw_split(root: Path, split: str, config: LoaderConfig) -> list[Sample
             gt_dir = gt_root / drive / "proj_depth" / "groundtruth" / camera
             gts = png_stems(gt_dir) if config.require_gt else {}
             rgbs = raw.frames(drive, camera)
+            # a drive split between train and val (scripts/accumulate_lidar.py's targets): the other split's
+            # frames are no nearby frames, or training would see the validation images through the photometric term
+            other = root / "data_depth_velodyne" / ("val" if split == "train" else "train") / drive / "proj_depth" \
+                / "velodyne_raw" / camera
+            other_frames = {frame_number(path) for path in png_stems(other).values()}
+            nearby = {frame: path for frame, path in rgbs.items() if frame not in other_frames}
             for stem in sorted(sparse):
                 sparse_path = sparse[stem]
                 frame = frame_number(sparse_path)
@@ -292,7 +298,7 @@ def _list_raw_split(root: Path, split: str, config: LoaderConfig) -> list[Sample
                     K=raw.intrinsics(date, camera, sparse_path), gt_path=gt_path, drive=drive,
                     camera=camera, frame=frame, raw_image_dir=raw.image_dir(drive, camera))
                 if config.with_near:
-                    record.near_frames = near_frames_of(frame, rgbs, config.near_window, record)
+                    record.near_frames = near_frames_of(frame, nearby, config.near_window, record)
                 _attach_synthetic_extras(record, root, config)
                 records.append(record)
     if not records:

@@ -129,6 +129,24 @@ def photo_error(depth: np.ndarray, grey_cur: np.ndarray, grey_near: np.ndarray, 
     return error
 
 
+def merge_moved_scans(confirmed: np.ndarray, moved_scans: list[np.ndarray], radius: int, tolerance: float,
+                      photo_ok) -> tuple[np.ndarray, int, int]:
+    """The target of a frame: its cleaned scan ``confirmed`` (H x W metres) plus the points of each moved
+    nearby scan (H x W metres, in order) that ``confirmed`` confirms (``consistent_with``), that land on an
+    empty pixel and pass ``photo_ok`` (H x W metres -> bool). Only the frame's own cleaned scan confirms:
+    points added from an earlier nearby scan do not confirm later ones (a chain of them would walk away from
+    what the frame measured). Returns (target H x W float32 metres, points moved in, points kept)."""
+    target = confirmed.astype(np.float32).copy()
+    n_moved = n_kept = 0
+    for moved in moved_scans:
+        keep = consistent_with(moved, confirmed, radius, tolerance) & (target == 0)
+        keep &= photo_ok(np.where(keep, moved, 0.0))
+        n_moved += int((moved > 0).sum())
+        n_kept += int(keep.sum())
+        target[keep] = moved[keep]
+    return target, n_moved, n_kept
+
+
 def accumulate_frame(job: dict) -> dict:
     """One frame's accumulated target; ``job`` holds its frame, images, depths, K and the settings.
 
@@ -166,15 +184,9 @@ def accumulate_frame(job: dict) -> dict:
         clean = remove_sparse_outliers(torch.from_numpy(scan)[None, None], 7, job["outlier_threshold"])[0, 0].numpy()
     else:
         clean = scan
-    target = np.where(photo_ok(clean), clean, 0.0).astype(np.float32)
-    n_moved = n_kept = 0
-    for near, T in poses.items():
-        moved = move_scan(depths[near], T, K)
-        keep = consistent_with(moved, target, job["radius"], job["tolerance"]) & (target == 0)
-        keep &= photo_ok(np.where(keep, moved, 0.0))
-        n_moved += int((moved > 0).sum())
-        n_kept += int(keep.sum())
-        target[keep] = moved[keep]
+    confirmed = np.where(photo_ok(clean), clean, 0.0).astype(np.float32)
+    moved_scans = [move_scan(depths[near], T, K) for near, T in poses.items()]
+    target, n_moved, n_kept = merge_moved_scans(confirmed, moved_scans, job["radius"], job["tolerance"], photo_ok)
     return {"frame": frame, "target": target, "n_pairs": len(poses), "n_moved": n_moved, "n_kept": n_kept,
             "n_scan": int((scan > 0).sum()), "n_scan_kept": int(((target > 0) & (scan > 0)).sum()),
             "n_target": int((target > 0).sum())}

@@ -46,6 +46,20 @@ def test_consistency_keeps_confirmed_points_only():
     assert keep[11, 12] and not keep[10, 5] and not keep[9, 9] and keep.sum() == 1
 
 
+def test_only_the_frames_own_scan_confirms_moved_points():
+    """A point 3 px from the frame's own point is confirmed; one 3 px beyond that (6 px from anything the
+    frame measured) is not, even though the first was added before it (it used to be: a chain)."""
+    confirmed = np.zeros((20, 30), np.float32)
+    confirmed[10, 10] = 10.0
+    first, second = np.zeros_like(confirmed), np.zeros_like(confirmed)
+    first[10, 13] = 10.1
+    second[10, 16] = 10.2
+    target, n_moved, n_kept = acc.merge_moved_scans(confirmed, [first, second], radius=3, tolerance=0.05,
+                                                    photo_ok=lambda depth: depth > 0)
+    assert target[10, 13] == pytest.approx(10.1) and target[10, 16] == 0 and target[10, 10] == 10.0
+    assert (n_moved, n_kept) == (2, 1)
+
+
 def test_real_drive_gives_denser_targets_in_the_official_layout(tmp_path):
     frames = realdata("udacity_sfnd_kitti") / "2011_09_26"
     calib = realdata("packnet_kitti_tiny") / "2011_09_26"
@@ -71,3 +85,6 @@ def test_real_drive_gives_denser_targets_in_the_official_layout(tmp_path):
     train = KittiDepth(out, "train", LoaderConfig(modality="d", require_gt=True))
     val = KittiDepth(out, "val", LoaderConfig(modality="d", require_gt=True))
     assert len(train) == 3 and len(val) == 1 and train[0]["gt"].shape == (1, 352, 1216)
+    # the drive is in both splits: a training frame's nearby frames (the photometric term's) are training frames
+    near = KittiDepth(out, "train", LoaderConfig(modality="rgbd", require_gt=True, with_near=True, near_window=3))
+    assert [record.near_frames for record in near.samples] == [(1, 2), (0, 2), (0, 1)]  # never frame 3 (val)

@@ -1,4 +1,6 @@
 """criteria.py: masked depth losses, smoothness, photometric loss and the combined training loss."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -337,6 +339,31 @@ def test_photo_region_above_lidar_leaves_the_lidar_rows_to_the_sparse_term():
     assert grads["above-lidar"][top].abs().sum() > 0
     with pytest.raises(ValueError, match="photo_region"):
         DepthCompletionLoss("photo", photo_region="left")
+
+
+def test_drop_loss_dropped_scores_the_hidden_points_and_masks_the_photometric_term_with_the_whole_scan():
+    """--drop-loss dropped (batch["d_hidden"]): the depth loss sees only the hidden points, but the photometric
+    mask, the band above the LiDAR and the outlier removal see the whole scan (they used to see the hidden
+    points only: the kept LiDAR pixels got the photometric term, a see-through point could come back)."""
+    batch = full_batch()
+    d = torch.zeros_like(batch["d"])
+    d[:, :, HEIGHT // 2:, ::3] = 8.0
+    d[:, :, HEIGHT // 2 + 2, 4] = 30.0  # seen through the 8 m points around it
+    batch["d"] = d
+    hidden = torch.zeros_like(d, dtype=torch.bool)
+    hidden[:, :, HEIGHT // 2 + 2, :] = True  # the row of the see-through point
+    loss = DepthCompletionLoss("sparse+photo", w_smooth=0.0, photo_scales=(1,), sparse_outlier_removal=True,
+                               photo_region="above-lidar")
+    supervision = loss._supervision({**batch, "d_hidden": hidden})
+    target = loss._depth_target(supervision, {**batch, "d_hidden": hidden})
+    assert supervision[0, 0, HEIGHT // 2 + 2, 4] == 0 and target[0, 0, HEIGHT // 2 + 2, 4] == 0
+    assert torch.equal(target > 0, hidden & (supervision > 0))
+    pred = depth_map(PLANE_Z * 1.2, requires_grad=True)
+    loss._photometric(pred, {**batch, "d_hidden": hidden}, supervision).backward()
+    assert pred.grad[0, 0, HEIGHT // 2:].abs().sum() == 0  # the band ends where the whole scan begins
+    assert pred.grad[0, 0, : HEIGHT // 2 - 2].abs().sum() > 0
+    total, parts = loss(depth_map(PLANE_Z, requires_grad=True), {**batch, "d_hidden": hidden})
+    assert parts["depth"] > 0 and math.isfinite(total.item())
 
 
 def test_automask_region_lidar_view_keeps_the_rows_above_the_lidar():

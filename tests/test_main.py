@@ -184,6 +184,21 @@ def test_resumed_run_keeps_saved_options_unless_given_again():
     assert merged.data_folder == Path("/data/x") and merged.resume == Path("run/last.pth")
 
 
+def test_a_loss_preset_given_again_on_resume_sets_its_switches():
+    """--resume ... --loss-preset ours used to keep the saved switches (args.json said "ours", the loss was not)."""
+    saved = helper.to_jsonable(vars(options.parse_args(["-m", "sparse+photo", "--photo-ssim", "--w-smooth", "0.2"])))
+    argv = ["--resume", "run/last.pth", "--loss-preset", "ours"]
+    merged = options.merge_resumed_args(saved, options.parse_args(argv), options.explicit_options(argv))
+    assert merged.loss_preset == "ours" and merged.photo_ssim and merged.drop_input_points == 0.5
+    assert merged.w_smooth == 0.5 and merged.train_mode == "sparse+photo"
+    argv = ["--resume", "run/last.pth", "--loss-preset", "paper"]  # back to the paper's: its switches are off
+    merged = options.merge_resumed_args(saved, options.parse_args(argv), options.explicit_options(argv))
+    assert not merged.photo_ssim and merged.w_smooth == 0.1
+    argv = ["--resume", "run/last.pth"]  # not given again: the saved switches
+    merged = options.merge_resumed_args(saved, options.parse_args(argv), options.explicit_options(argv))
+    assert merged.photo_ssim and merged.w_smooth == 0.2
+
+
 # ============================================================================ training, one step at a time
 
 def photometric_batch(root: Path, n_batch: int = 2) -> dict:
@@ -540,7 +555,8 @@ def test_predict_without_intrinsics_writes_the_depth_pngs(tmp_path, capsys):
     (["--evaluate", "x.pth", "--test", "--baselines"], "--baselines scores the classical fills against the GT"),
     (["--evaluate", "x.pth", "--test", "--max-val-samples", "3"], "--max-val-samples would leave frames out"),
     (["--ply-max-depth", "40"], "--ply-max-depth is only used with --predict"),
-    (["--drop-loss", "dropped"], "--drop-loss dropped scores the points hidden by --drop-input-points"),
+    (["-m", "sparse", "--drop-loss", "dropped"], "--drop-loss dropped scores the points hidden by --drop-input-points"),
+    (["-m", "dense+photo", "--drop-input-points", "0.3", "--drop-loss", "dropped"], "it needs -m sparse or sparse+photo"),
 ])
 def test_options_that_would_be_silently_ignored_are_refused(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -551,7 +567,11 @@ def test_options_that_would_be_silently_ignored_are_refused(argv, message, capsy
 def test_photometric_switches_without_a_photometric_term_warn():
     with pytest.warns(UserWarning, match="--photo-ssim, --photo-automask has no effect with --train-mode dense"):
         options.parse_args(["-m", "dense", "--photo-ssim", "--photo-automask"])
-    args = options.parse_args(["-m", "dense", "--drop-input-points", "0.3", "--drop-loss", "dropped"])
+    with pytest.warns(UserWarning, match="--photo-region, --photo-min-parallax has no effect with --train-mode sparse"):
+        options.parse_args(["-m", "sparse", "--photo-region", "above-lidar", "--photo-min-parallax", "2"])
+    with pytest.warns(UserWarning, match="--sparse-outlier-removal has no effect with --train-mode dense"):
+        options.parse_args(["-m", "dense", "--sparse-outlier-removal"])
+    args = options.parse_args(["-m", "sparse", "--drop-input-points", "0.3", "--drop-loss", "dropped"])
     assert args.drop_loss == "dropped"
 
 

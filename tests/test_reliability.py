@@ -573,3 +573,40 @@ def test_temp_folder_of_a_killed_generation_is_removed_next_time(tmp_path):
     assert len(list(cache.glob(".synthetic_kitti_*"))) == 1  # SIGKILL: nothing could clean up
     root = ensure_synthetic_dataset(cache, SyntheticConfig(**TINY_SYNTHETIC))
     assert list(cache.iterdir()) == [root]
+
+
+# ============================================================================ resume: the schedule, the rank metric
+
+def test_resume_with_an_earlier_start_epoch_goes_back_on_the_schedule(tiny_root, tmp_path):
+    """--start-epoch before the checkpoint's epoch: the learning rate of that epoch (it kept the later one)."""
+    results = tmp_path / "results"
+    argv = train_argv(tiny_root, results, "--max-train-samples", "1", "--lr-step", "1", "--lr-gamma", "0.5")
+    argv[argv.index("--epochs") + 1] = "3"
+    assert main.main(argv) == 0
+    run = results / "run"
+    assert [float(r["lr"]) for r in rows(run / "train.csv")] == [1e-3, 5e-4, 2.5e-4]
+    assert main.main(["--resume", str(run / "last.pth"), "--start-epoch", "1", "--epochs", "2", "--no-progress"]) == 0
+    assert [float(r["lr"]) for r in rows(run / "train.csv")] == [1e-3, 5e-4]  # epoch 1 again, at its own rate
+
+
+def test_mid_epoch_resume_refuses_another_seed(tiny_root, tmp_path, capsys):
+    results = tmp_path / "results"
+    run = stopped_after_one_step(train_argv(tiny_root, results))
+    resume = train_argv(tiny_root, results, "--resume", str(run / "last.pth"))
+    assert main.main(resume + ["--seed", "7"]) == 2
+    line = error_line(capsys)
+    assert "--seed 0" in line and "--start-epoch 0" in line
+    assert main.main(resume + ["--seed", "7", "--start-epoch", "0"]) == 0
+
+
+def test_another_rank_metric_on_resume_starts_a_new_best(clean_run, tmp_path, capsys):
+    """The old best's value is of another metric: compared with it, delta1 (higher is better) never beat an
+    RMSE, so best.pth froze; the next validation now becomes best.pth."""
+    run = copy_run(clean_run, tmp_path)
+    before = torch.load(run / "best.pth", weights_only=True)["best"]
+    assert before["metric"] == "rmse"
+    assert main.main(["--resume", str(run / "last.pth"), "--epochs", "2", "--rank-metric", "delta1",
+                      "--no-progress"]) == 0
+    assert "--rank-metric delta1 replaces rmse" in capsys.readouterr().out
+    after = torch.load(run / "best.pth", weights_only=True)["best"]
+    assert after["metric"] == "delta1" and after["epoch"] == 1
