@@ -223,7 +223,8 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
         raise InputError(f"{split} of {data_folder}: {exc}") from None
     kept = ", the LiDAR's depth kept at its pixels" if args.keep_lidar else ""
     print(f"evaluating {args.evaluate} on {split} of {data_folder} ({len(dataset)} samples, {size}{kept})", flush=True)
-    results = evaluate_loader(net, ReadErrors(loader, f"{split} sample"), device, amp_dtype=amp_dtype, channels_last=args.channels_last,
+    results = evaluate_loader(net, ReadErrors(loader, f"{split} sample"), device, amp_dtype=amp_dtype,
+                              channels_last=args.channels_last,
                               baselines=args.baselines and not args.test, save_pred=save_pred,
                               file_names=prediction_file_names(dataset), with_metrics=not args.test,
                               progress=not args.no_progress,

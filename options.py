@@ -582,8 +582,8 @@ def _check_ranges(args: argparse.Namespace) -> None:
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
     if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo"):
-        raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or sparse+photo, "
-                         f"not -m {args.train_mode}")
+        raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or "
+                         f"sparse+photo, not -m {args.train_mode}")
     if args.drop_loss != "all" and args.drop_input_points == 0:
         raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
                          "none are hidden: give --drop-input-points F > 0")

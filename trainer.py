@@ -39,7 +39,7 @@ import options
 import visualize
 from averaging import WeightAverage
 from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
-from metrics import MetricAccumulator, is_better
+from metrics import METRIC_KEYS, MetricAccumulator, is_better
 from model import DepthCompletionNet, count_parameters
 from wiring import (FREE_NETWORK_OPTIONS, NETWORK_OPTIONS, DataError, InputError, ReadErrors, amp_settings,
                     autocast, build_criterion, build_dataset, check_network_options, drop_input_points,
@@ -83,6 +83,10 @@ class RunningMeans:
         return {key: self.sums[key] / self.counts[key] for key in self.sums if self.counts[key]}
 
 
+# The running means of a training step: the criterion's parts and the step's timings (trainer.run_epoch).
+MEAN_KEYS = ("depth", "photo", "smooth", "total", "time_data", "time_compute")
+
+
 class EpochProgress:
     """What the train.csv row of the epoch under way is computed from: running means of the losses and
     timings, samples and (static) nearby-frame pairs seen, train RMSE / MAE and seconds of training.
@@ -99,6 +103,31 @@ class EpochProgress:
         return {"sums": dict(self.means.sums), "counts": dict(self.means.counts), "n_samples": self.n_samples,
                 "seconds": self.seconds, "pair_counts": self.pair_counts.clone(),
                 "metrics": self.metrics.state_dict()}
+
+    def to_vector(self) -> list[float]:
+        """The additive parts (loss / timing sums and counts, samples, pairs, train metric sums) as one vector,
+        summed over the processes of torchrun by ``Trainer.combined_progress``."""
+        metrics = self.metrics.state_dict()
+        return ([self.means.sums.get(key, 0.0) for key in MEAN_KEYS] +
+                [float(self.means.counts.get(key, 0)) for key in MEAN_KEYS] + [float(self.n_samples)] +
+                self.pair_counts.tolist() + [metrics["sums"][key] for key in METRIC_KEYS] +
+                [float(metrics["n_pixels"]), float(metrics["count"]), float(metrics["n_skipped"])])
+
+    @classmethod
+    def from_vector(cls, values: list[float], seconds: float) -> "EpochProgress":
+        """The progress of a ``to_vector`` (e.g. summed over the processes); ``seconds`` of training."""
+        n = len(MEAN_KEYS)
+        progress = cls()
+        for key, total, count in zip(MEAN_KEYS, values[:n], values[n:2 * n]):
+            if count:
+                progress.means.sums[key], progress.means.counts[key] = total, int(round(count))
+        progress.n_samples, progress.seconds = int(round(values[2 * n])), seconds
+        progress.pair_counts = torch.tensor(values[2 * n + 1:2 * n + 3], dtype=torch.float64)
+        rest = values[2 * n + 3:]
+        progress.metrics.load_state_dict({"sums": dict(zip(METRIC_KEYS, rest[:len(METRIC_KEYS)])),
+                                          "n_pixels": int(round(rest[-3])), "count": int(round(rest[-2])),
+                                          "n_skipped": int(round(rest[-1]))})
+        return progress
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.means.sums.update({k: float(v) for k, v in state["sums"].items()})
@@ -144,6 +173,7 @@ class Trainer:
         self.best: dict[str, Any] | None = None
         self.n_nonfinite = 0
         self.progress = EpochProgress()  # of the epoch under way
+        self.progress_to_save: EpochProgress | None = None  # the progress of all processes, when combined
         self.run_lock: helper.RunLock | None = None  # a new run's folder (run_training locks a resumed one)
         self.stop: helper.GracefulInterrupt | None = None
         self.stop_now = False  # stop agreed by every process (set at step boundaries)
@@ -403,6 +433,7 @@ class Trainer:
         self.sampler.skip_first(self.batch_in_epoch * self.args.batch_size)
         if self.batch_in_epoch == 0:
             self.progress = EpochProgress()
+        self.progress_to_save = None
         progress = self.progress  # restored from the checkpoint when resuming mid-epoch
         t_start, seconds_before = time.perf_counter(), progress.seconds
         bar = tqdm(self.train_loader, desc=f"epoch {self.epoch}", dynamic_ncols=True,
@@ -426,29 +457,37 @@ class Trainer:
             self.log_step(bar, batch, pred, parts, t_data, t_compute, first=index == 0,
                           pair_counts=progress.pair_counts)
             if self.args.save_every_steps and self.global_step % self.args.save_every_steps == 0:
+                self.progress_to_save = self.combined_progress()  # every process: a collective
                 self.save_last()
+                self.progress_to_save = None
             if self.stop_now:
                 break
             t_ready = time.perf_counter()
         bar.close()
         progress.seconds = seconds_before + time.perf_counter() - t_start
+        # every process's steps (torchrun): the means, counts and train metrics summed over the processes;
+        # also what a checkpoint of this position saves (a stopped run's, the one before validation)
+        progress = self.progress_to_save = self.combined_progress()
         row = {"epoch": self.epoch, "step": self.global_step, "lr": self.optimizer.param_groups[0]["lr"],
                "n_steps": self.batch_in_epoch, **progress.means.means(),
-               "samples_per_s": progress.n_samples * self.ctx.world_size / max(progress.seconds, 1e-9),
+               "samples_per_s": progress.n_samples / max(progress.seconds, 1e-9),
                "time_epoch": progress.seconds}
         if progress.metrics.count:
             row.update({key: value for key, value in progress.metrics.mean().items() if key in ("rmse", "mae")})
         if self.train_set.config.with_near:
-            n_static, n_pairs = self.reduce_counts(progress.pair_counts)
+            n_static, n_pairs = progress.pair_counts.tolist()
             row.update({"static_pairs": int(n_static), "n_pairs": int(n_pairs)})
         return row
 
-    def reduce_counts(self, counts: torch.Tensor) -> list[float]:
-        """Sums of ``counts`` (float64 vector) over the processes."""
-        if self.ctx.distributed:
-            counts = self.comm_tensor("counts", counts.tolist(), torch.float64)
-            dist.all_reduce(counts)
-        return counts.cpu().tolist()
+    def combined_progress(self) -> EpochProgress:
+        """The epoch's progress over all processes (a collective under torchrun: every process calls it);
+        on rank 0 after a mid-epoch resume it includes the steps before the stop (the other ranks restart
+        from zero, so the sum counts each step once)."""
+        if not self.ctx.distributed:
+            return self.progress
+        vector = self.comm_tensor("progress", self.progress.to_vector(), torch.float64)
+        dist.all_reduce(vector)
+        return EpochProgress.from_vector(vector.cpu().tolist(), self.progress.seconds)
 
     def comm_tensor(self, name: str, values: list[float], dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """The tensor of one of the trainer's collectives, filled with ``values``: one per ``name`` for the
@@ -652,7 +691,7 @@ class Trainer:
             "metrics": helper.to_jsonable(dict(metrics or {})), "world_size": self.ctx.world_size,
             "vis_max_depth": self.vis_max_depth, "torch_version": str(torch.__version__),
             "gt_kind": self.val_set.gt_kind if self.val_set is not None else None,
-            "epoch_progress": self.progress.state_dict() if self.batch_in_epoch else None,
+            "epoch_progress": (self.progress_to_save or self.progress).state_dict() if self.batch_in_epoch else None,
             "n_train_samples": len(self.train_set),
         }
 

@@ -49,11 +49,12 @@ def depth_to_uint16(depth: np.ndarray) -> np.ndarray:
     return np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
 
 
-def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
-    """Write H x W depth in metres as a KITTI uint16 PNG (atomically: temp file + rename)."""
+def write_depth_png(path: str | os.PathLike, depth: np.ndarray, durable: bool = True) -> None:
+    """Write H x W depth in metres as a KITTI uint16 PNG (atomically: temp file, fsync unless not
+    ``durable``, rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_imwrite(path, depth_to_uint16(depth))
+    _atomic_imwrite(path, depth_to_uint16(depth), durable)
 
 
 def read_rgb(path: str | os.PathLike, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
@@ -70,11 +71,11 @@ def read_rgb(path: str | os.PathLike, expected_hw: tuple[int, int] | None = None
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def write_rgb(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write an H x W x 3 uint8 RGB image (atomically)."""
+def write_rgb(path: str | os.PathLike, rgb: np.ndarray, durable: bool = True) -> None:
+    """Write an H x W x 3 uint8 RGB image (atomically; fsynced unless not ``durable``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR))
+    _atomic_imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR), durable)
 
 
 def read_intrinsics_txt(path: str | os.PathLike) -> np.ndarray:
@@ -96,12 +97,24 @@ def read_intrinsics_txt(path: str | os.PathLike) -> np.ndarray:
     return K
 
 
-def write_intrinsics_txt(path: str | os.PathLike, K: np.ndarray) -> None:
+def write_intrinsics_txt(path: str | os.PathLike, K: np.ndarray, durable: bool = True) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = unique_temp_path(path, ".tmp")
+    text = " ".join(f"{v:.6e}" for v in np.asarray(K, dtype=np.float64).reshape(9)) + "\n"
+    atomic_write_bytes(path, text.encode(), durable=durable)
+
+
+def atomic_write_bytes(path: Path, data: bytes, suffix: str = ".tmp", durable: bool = True) -> None:
+    """``data`` to a new temporary file beside ``path``, fsync (if ``durable``), rename onto ``path``: a crash
+    leaves the old or the new content, never half of it, and with fsync a power loss neither. Not
+    ``durable``: for files many at a time whose writer syncs once at the end (~7 ms less per file here)."""
+    fd, tmp = create_temp_beside(path, suffix)
     try:
-        tmp.write_text(" ".join(f"{v:.6e}" for v in np.asarray(K, dtype=np.float64).reshape(9)) + "\n")
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            if durable:
+                handle.flush()
+                os.fsync(handle.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -125,15 +138,13 @@ def create_temp_beside(path: Path, suffix: str = ".tmp") -> tuple[int, Path]:
     return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
 
 
-def _atomic_imwrite(path: Path, image: np.ndarray) -> None:
-    """cv2.imwrite to a unique temporary file, then rename onto ``path`` (concurrent writers never meet)."""
-    tmp = unique_temp_path(path, ".tmp" + path.suffix)
+def _atomic_imwrite(path: Path, image: np.ndarray, durable: bool = True) -> None:
+    """The image encoded by OpenCV (format from ``path``'s extension) written with ``atomic_write_bytes``
+    (a unique temporary file, fsync, rename: concurrent writers never meet, a crash leaves no half file)."""
     try:
-        if not cv2.imwrite(str(tmp), image):
-            raise OSError(f"cannot write image: {path}")
-        os.replace(tmp, path)
+        ok, encoded = cv2.imencode(path.suffix or ".png", image)
     except cv2.error as exc:
         raise OSError(f"cannot write image: {path}: {exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    if not ok:
+        raise OSError(f"cannot write image: {path}")
+    atomic_write_bytes(path, encoded.tobytes(), ".tmp" + path.suffix, durable)

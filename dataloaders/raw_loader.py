@@ -12,8 +12,9 @@ runs on any recording.
     dataset root holding ``kitti_raw/``. Each scan is projected into each camera (``dataloaders.velodyne``) the first time it is needed
     and stored as a KITTI uint16 PNG under ``SequenceConfig.projection_cache_dir`` (atomic writes:
     safe with DataLoader workers); later epochs and runs read the PNG. The cache folder of a
-    (drive, camera) is tagged with a hash of the projection matrix, image size and settings, so a
-    changed calibration never reuses stale maps. Frames with an image but no scan (KITTI drops a
+    (drive, camera) is tagged with a hash of the projection matrix, image size and settings, and each map's
+    name with a hash of its scan file (path, size, time: ``scan_key``), so neither a changed calibration nor
+    another data folder's scans sharing the cache reuse stale maps. Frames with an image but no scan (KITTI drops a
     few) are not samples but still serve as nearby frames.
 
 ``DepthFolder(root, split, config)``
@@ -65,8 +66,8 @@ import torch
 
 from dataloaders import transforms as T
 from dataloaders.calibration import read_intrinsics, velo_to_image
-from dataloaders.depth_io import (DEPTH_SCALE, create_temp_beside, depth_to_uint16, read_depth_png, read_intrinsics_txt,
-                                  read_rgb, write_depth_png, write_intrinsics_txt)
+from dataloaders.depth_io import (DEPTH_SCALE, atomic_write_bytes, depth_to_uint16, read_depth_png,
+                                  read_intrinsics_txt, read_rgb, write_depth_png, write_intrinsics_txt)
 from dataloaders.kitti_loader import (FrameDataset, LoaderConfig, SampleRecord, check_sizes_agree, drive_date,
                                       evenly_spaced, frame_number, png_stems)
 from dataloaders.velodyne import DEFAULT_MIN_DEPTH_M, load_velodyne_bin, project_velodyne
@@ -403,6 +404,15 @@ def projection_tag(P_velo_to_img: np.ndarray, image_hw: tuple[int, int], min_dep
     return hashlib.sha1(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def scan_key(scan_path: Path) -> str:
+    """Short hash of a scan file's identity (resolved path, size, modification time): part of its cached
+    projection's name, so that two data folders sharing a --projection-cache (same drive names, same
+    calibration, other scans) or a scan rewritten in place never read another scan's projection."""
+    stat = Path(scan_path).stat()
+    identity = f"{Path(scan_path).resolve()}|{stat.st_size}|{stat.st_mtime_ns}"
+    return hashlib.sha1(identity.encode()).hexdigest()[:8]
+
+
 def write_depth_png_atomic(path: Path, depth: np.ndarray) -> np.ndarray:
     """H x W metres -> KITTI uint16 PNG via a private temporary file + rename (concurrent writers are safe).
 
@@ -414,15 +424,7 @@ def write_depth_png_atomic(path: Path, depth: np.ndarray) -> np.ndarray:
     if not ok:
         raise OSError(f"cannot encode depth PNG for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = create_temp_beside(path)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(encoded.tobytes())
-        os.replace(tmp_name, path)
-    except BaseException:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
+    atomic_write_bytes(path, encoded.tobytes(), durable=False)  # a cache: a lost map is projected again
     return stored
 
 
@@ -499,7 +501,8 @@ class KittiRawDrives(_SequenceDataset):
             frames = images[camera]
             cache = self.cache_dir / drive.name / camera / projection_tag(P, sizes[camera], DEFAULT_MIN_DEPTH_M)
             return RawSampleRecord(
-                name=f"{drive.name}/{camera}/{frame:010d}", sparse_path=cache / f"{frame:010d}.png",
+                name=f"{drive.name}/{camera}/{frame:010d}",
+                sparse_path=cache / f"{frame:010d}_{scan_key(scans[frame])}.png",
                 rgb_path=frames[frame], K=K, drive=drive.name, camera=camera, frame=frame,
                 raw_image_dir=drive.folder / camera / "data", scan_path=scans[frame], P_velo_to_img=P,
                 image_hw=sizes[camera], frame_paths=frames)

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from dataloaders.calibration import write_cam_to_cam, write_rigid
-from dataloaders.depth_io import (read_depth_png, read_rgb, unique_temp_path, write_depth_png, write_intrinsics_txt,
+from dataloaders.depth_io import (atomic_write_bytes, read_depth_png, read_rgb, write_depth_png, write_intrinsics_txt,
                                   write_rgb)
 
 from .config import (COMPLETE_MARKER, GENERATOR_VERSION, GT_FRAME_MARGIN, GT_TOLERANCE_MAX_M, GT_TOLERANCE_MIN_M,
@@ -37,12 +37,12 @@ from .scene import build_drive_scene
 
 
 def _write_uint8_png(path: Path, image: np.ndarray) -> None:
-    """Write an H x W uint8 image as PNG (atomically: temp file + rename)."""
+    """Write an H x W uint8 image as PNG (atomically: temp file + rename; synced with the whole set)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = unique_temp_path(path, ".tmp" + path.suffix)
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(image, dtype=np.uint8)):
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image, dtype=np.uint8))
+    if not ok:
         raise OSError(f"cannot write image: {path}")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, encoded.tobytes(), ".tmp.png", durable=False)
 
 
 def _write_poses(path: Path, poses: np.ndarray) -> None:
@@ -153,8 +153,8 @@ def generate_drive(job: DriveJob) -> dict:
         T_velo_cam = T_cam_from_cam2 @ T_velo_cam2
         for k in range(cfg.n_frames):
             view = render_view(states[k], scene.road, poses[k], K, hw, cfg.max_depth_m, scene.s_cam[k])
-            write_rgb(paths["rgb"] / _frame_name(k), view.rgb)
-            write_depth_png(paths["dense"] / _frame_name(k), view.depth)
+            write_rgb(paths["rgb"] / _frame_name(k), view.rgb, durable=False)
+            write_depth_png(paths["dense"] / _frame_name(k), view.depth, durable=False)
             if not GT_FRAME_MARGIN <= k < cfg.n_frames - GT_FRAME_MARGIN:
                 continue
             fwd = scans[k].forward
@@ -162,8 +162,8 @@ def generate_drive(job: DriveJob) -> dict:
             raw, (beam,), win = project_nearest(pts, [scans[k].beam[fwd] + 1], K, hw)
             window = scans[k - GT_FRAME_MARGIN:k + GT_FRAME_MARGIN + 1]
             gt = accumulate_gt(window, view, cfg.max_depth_m)
-            write_depth_png(paths["velodyne_raw"] / _frame_name(k), raw)
-            write_depth_png(paths["groundtruth"] / _frame_name(k), gt)
+            write_depth_png(paths["velodyne_raw"] / _frame_name(k), raw, durable=False)
+            write_depth_png(paths["groundtruth"] / _frame_name(k), gt, durable=False)
             _write_uint8_png(paths["beam_index"] / _frame_name(k), beam.astype(np.uint8))
             n_see = count_see_through(pts[win], view)
             for key, val in _density_counts(raw, gt, view.depth, crop, v_top, n_see).items():
@@ -218,19 +218,21 @@ def _write_depth_selection(root: Path, plan: list[dict], config: SyntheticConfig
         K = crop_intrinsics(Ks[d["date"]], top, left)
         if i % 2 == 0:
             stem, fr = d["name"], f"{k:010d}"
-            write_rgb(sel_root / "image" / f"{stem}_image_{fr}_image_02.png", rgb)
-            write_depth_png(sel_root / "velodyne_raw" / f"{stem}_velodyne_raw_{fr}_image_02.png", raw)
+            write_rgb(sel_root / "image" / f"{stem}_image_{fr}_image_02.png", rgb, durable=False)
+            write_depth_png(sel_root / "velodyne_raw" / f"{stem}_velodyne_raw_{fr}_image_02.png", raw, durable=False)
             gt = crop(read_depth_png(paths["groundtruth"] / _frame_name(k), hw))
-            write_depth_png(sel_root / "groundtruth_depth" / f"{stem}_groundtruth_depth_{fr}_image_02.png", gt)
+            write_depth_png(sel_root / "groundtruth_depth" / f"{stem}_groundtruth_depth_{fr}_image_02.png", gt,
+                            durable=False)
             dense = crop(read_depth_png(paths["dense"] / _frame_name(k), hw))
-            write_depth_png(sel_root / "dense_depth_synthetic" / f"{stem}_dense_depth_{fr}_image_02.png", dense)
-            write_intrinsics_txt(sel_root / "intrinsics" / f"{stem}_image_{fr}_image_02.txt", K)
+            write_depth_png(sel_root / "dense_depth_synthetic" / f"{stem}_dense_depth_{fr}_image_02.png", dense,
+                            durable=False)
+            write_intrinsics_txt(sel_root / "intrinsics" / f"{stem}_image_{fr}_image_02.txt", K, durable=False)
             n_sel += 1
         else:
             name = f"{n_test:010d}"
-            write_rgb(test_root / "image" / f"{name}.png", rgb)
-            write_depth_png(test_root / "velodyne_raw" / f"{name}.png", raw)
-            write_intrinsics_txt(test_root / "intrinsics" / f"{name}.txt", K)
+            write_rgb(test_root / "image" / f"{name}.png", rgb, durable=False)
+            write_depth_png(test_root / "velodyne_raw" / f"{name}.png", raw, durable=False)
+            write_intrinsics_txt(test_root / "intrinsics" / f"{name}.txt", K, durable=False)
             n_test += 1
     return n_sel, n_test
 
@@ -415,6 +417,7 @@ def ensure_synthetic_dataset(cache_dir: str | os.PathLike, config: SyntheticConf
     try:
         with _sigterm_exits():
             generate_dataset(tmp, config, progress=progress)
+            os.sync()  # every file on disk before the marker and the rename (the writers skip a per-file fsync)
             (tmp / COMPLETE_MARKER).write_text(identity)
             try:
                 os.rename(tmp, final)

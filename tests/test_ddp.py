@@ -50,10 +50,15 @@ def _ddp_worker(rank: int, port: int, argv: list[str], out_dir: str) -> None:
         indices = torch.tensor([index for _, index in trainer.sampler])
         all_indices = [torch.zeros_like(indices) for _ in range(WORLD_SIZE)]
         dist.all_gather(all_indices, indices)  # tensors that outlive the process group (Trainer.comm_tensor)
+        local = torch.tensor([trainer.progress.means.sums["depth"], trainer.progress.means.counts["depth"]],
+                             dtype=torch.float64)  # this process's own steps
+        all_local = [torch.zeros_like(local) for _ in range(WORLD_SIZE)]
+        dist.all_gather(all_local, local)
         if rank == 0:
             torch.save({"exit_code": exit_code, "max_param_diff": (gathered[1] - gathered[0]).abs().max().item(),
                         "indices": [i.tolist() for i in all_indices], "step": trainer.global_step,
-                        "run_dir": str(trainer.run_dir)}, Path(out_dir) / "result.pt")
+                        "run_dir": str(trainer.run_dir), "depth_sums": [t.tolist() for t in all_local]},
+                       Path(out_dir) / "result.pt")
     finally:
         if trainer is not None:
             trainer.release_process_group()
@@ -122,6 +127,11 @@ def test_ddp_two_gloo_processes_stay_in_sync(tiny_root, tmp_path):
     state = torch.load(results / "ddp" / "last.pth", weights_only=True)
     assert state["world_size"] == WORLD_SIZE and state["next_epoch"] == 1
     assert state["ema"]["n_updates"] == 1 and set(state["train_model"]) == set(state["model"])  # --ema-decay
+    # train.csv: the mean over both processes' steps (it used to be rank 0's alone)
+    (sum0, n0), (sum1, n1) = result["depth_sums"]
+    assert n0 == n1 == 1 and sum0 != sum1
+    row = helper.CsvLog(results / "ddp" / "train.csv").read()[0]
+    assert float(row["depth"]) == pytest.approx((sum0 + sum1) / (n0 + n1), rel=1e-6)
     for rank in range(WORLD_SIZE):  # the group ended in release_process_group, with the trainer still alive
         assert torch.load(tmp_path / f"released_{rank}.pt", weights_only=True)["gloo_threads"] == []
 

@@ -60,3 +60,25 @@ def test_synthetic_dataset_folder_follows_the_umask(tmp_path, umask, monkeypatch
     assert folder.is_dir() and (folder / writer.COMPLETE_MARKER).is_file()
     assert mode(folder) == 0o750
     assert not [p for p in (tmp_path / "cache").iterdir() if p.name.startswith(".")]
+
+
+def test_images_and_intrinsics_are_fsynced_and_the_synthetic_set_syncs_once(tmp_path, monkeypatch):
+    """The README's promise for run folders: temporary file, fsync, rename (the image writers skipped the
+    fsync). The synthetic generator writes thousands of files without one (~7 ms each) and syncs once
+    before its completion marker."""
+    from dataloaders import depth_io
+    from visualize import save_image
+    calls = {"fsync": 0, "sync": 0}
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.__setitem__("fsync", calls["fsync"] + 1), real_fsync(fd)))
+    monkeypatch.setattr(os, "sync", lambda: calls.__setitem__("sync", calls["sync"] + 1))
+    save_image(tmp_path / "grid.png", np.zeros((4, 6, 3), np.uint8))
+    depth_io.write_depth_png(tmp_path / "pred.png", np.ones((4, 6), np.float32))
+    depth_io.write_intrinsics_txt(tmp_path / "K.txt", np.eye(3))
+    assert calls == {"fsync": 3, "sync": 0}
+    depth_io.write_depth_png(tmp_path / "cache.png", np.ones((4, 6), np.float32), durable=False)
+    assert calls["fsync"] == 3 and depth_io.read_depth_png(tmp_path / "cache.png").max() == 1.0
+    root = sk.ensure_synthetic_dataset(tmp_path / "cache", sk.SyntheticConfig(
+        n_drives=2, n_frames=12, height=32, width=96, workers=1))
+    assert (root / sk.COMPLETE_MARKER).is_file()
+    assert calls["sync"] == 1 and calls["fsync"] <= 3 + 5  # the set's few JSON files, not its images

@@ -134,6 +134,26 @@ def test_projection_cache_is_written_once_and_reused(raw_root, cache, monkeypatc
     assert sorted(Path(cache).rglob("*.png")) == pngs
 
 
+def test_a_shared_projection_cache_never_serves_another_folders_scans(raw_root, cache, tmp_path):
+    """Two data folders with the same drive names and calibration but other scans share --projection-cache:
+    each gets the projection of its own scans (keyed by drive, camera and calibration only, the second
+    read the first's maps)."""
+    import shutil
+    first = KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache))
+    reference = first[0]["d"]
+    other = tmp_path / "other"
+    shutil.copytree(raw_root, other, symlinks=False)
+    scan = Path(str(first.samples[0].scan_path).replace(str(raw_root), str(other)))
+    points = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    points[:, :3] *= 1.25  # the same frame of another recording: every point farther
+    points.tofile(scan)
+    second = KittiRawDrives(other, "train", plain(projection_cache_dir=cache))
+    moved = second[0]["d"]
+    valid = (moved > 0) & (reference > 0)
+    assert valid.any() and not torch.equal(moved, reference)
+    assert torch.equal(second[1]["d"], first[1]["d"])  # an unchanged scan's map is still the same
+
+
 def test_fresh_projection_equals_what_the_cache_returns_later(raw_root, cache):
     ds = KittiRawDrives(raw_root, "train", plain(projection_cache_dir=cache))
     projected, made = ds.sparse_depth(ds.samples[3])
