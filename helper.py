@@ -105,6 +105,15 @@ def check_writable(folder: str | os.PathLike) -> None:
         raise write_failure(folder, exc, "write in") from None
 
 
+def check_output_file(path: str | os.PathLike, option: str) -> None:
+    """A file that will be written after long work: ``WriteError`` naming ``option`` now if ``path`` is a
+    folder or its folder cannot be written (it is created if needed)."""
+    path = Path(path)
+    if path.is_dir():
+        raise WriteError(f"{option} {path} is a folder; give a file name")
+    check_writable(path.parent)
+
+
 TEMP_FILE_PATTERNS = (".*.tmp", "images/.*.tmp.png")
 
 

@@ -391,6 +391,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def option_groups() -> dict[str, set[str]]:
+    """{group title ("data", "model / ablation", ...): the dests of its options}, as --help lists them."""
+    parser = build_parser()
+    return {group.title: {action.dest for action in group._group_actions} for group in parser._action_groups
+            if group.title not in ("positional arguments", "options", "optional arguments")}
+
+
 def explicit_options(argv: list[str] | None = None) -> set[str]:
     """Names (dests) of the options given explicitly on the command line ``argv``."""
     parser = build_parser()

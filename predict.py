@@ -88,10 +88,16 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
     return K
 
 
-# Options --predict would silently ignore: those of a dataset, of training and of evaluation.
-PREDICT_IGNORES = {"data_folder", "raw_folder", "resume", "init_from", "data_layout", "drives", "val", "crop",
-                   "train_crop", "sparsify", "cameras", "train_mode", "epochs", "lr", "max_train_samples",
-                   "max_val_samples", "final_eval", "test"}
+# What --predict reads besides the network options (checked against the checkpoint's network instead);
+# every other option given with it (a dataset's, a training's, a loss's, an evaluation's) is refused.
+PREDICT_USES = {"predict", "rgb", "sparse", "intrinsics", "camera", "out", "ply", "ply_max_depth", "color_bar",
+                "keep_lidar", "vis_max_depth", "colormap", "cpu", "threads", "amp", "channels_last", "no_progress"}
+
+
+def ignored_by_predict(explicit: set[str]) -> list[str]:
+    """The options of ``explicit`` that --predict would not use, sorted."""
+    network = options.option_groups()["model / ablation"] | {"input"}
+    return sorted(explicit - PREDICT_USES - network)
 
 
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
@@ -170,10 +176,11 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     explicit = options.explicit_options(argv)
-    ignored = sorted(explicit & PREDICT_IGNORES)
+    ignored = ignored_by_predict(explicit)
     if ignored:
-        raise InputError(f"--{ignored[0].replace('_', '-')} is not used by --predict (it reads --rgb / --sparse "
-                         "files, not a dataset, and trains nothing): omit it")
+        names = ", ".join("--" + name.replace("_", "-") for name in ignored)
+        raise InputError(f"{names}: not used by --predict (it reads --rgb / --sparse files, not a dataset, and "
+                         "trains or scores nothing): omit it")
     net, _ = load_model(args.predict, device)
     check_network_options(args, explicit, net.to_config(), "--predict", args.predict)
     check_keep_lidar(args, net.modality)

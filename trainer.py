@@ -765,6 +765,11 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
             resume_state = helper.load_checkpoint(args.resume)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(f"--resume: {exc}") from None
+        missing = [key for key in ("optimizer", "scheduler", "next_epoch", "step") if key not in resume_state]
+        if missing:
+            raise InputError(f"--resume {args.resume}: a weights-only checkpoint (exported or shipped; no "
+                             f"{', '.join(missing)}) cannot be continued: start a new run from its weights with "
+                             f"--init-from {args.resume}")
         args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
         if "model_config" in resume_state:
             check_resume_network(args, options.explicit_options(argv), resume_state)

@@ -684,11 +684,20 @@ class FrameDataset(Dataset):
         """Pose-cache key of the pair (record, near_frame)."""
         return cache.make_key(record.drive, record.camera, record.frame, near_frame, self.config.pose_method)
 
+    @property
+    def sparsify_tag(self) -> str | None:
+        """Names the thinned LiDAR in pose keys and table names (its PnP poses are other poses): the spec's
+        tag, with the seed for the random kinds (``frame_rng(seed, name)`` draws their points)."""
+        spec = self._sparsify
+        if spec is None:
+            return None
+        return spec.tag + (f"_seed{self.config.seed}" if spec.kind.startswith("uniform") and self.config.seed else "")
+
     def pair_key(self, record: SampleRecord, near_frame: int) -> str:
         """Key of the pair (record, near_frame) in the pose cache and the pose tables."""
         from dataloaders.pose_estimator import PoseCache
         key = self._pose_key(PoseCache, record, near_frame)
-        return key if self._sparsify is None else f"{key}__{self._sparsify.tag}"  # thinned LiDAR: other poses
+        return key if self._sparsify is None else f"{key}__{self.sparsify_tag}"  # thinned LiDAR: other poses
 
     def _get_pose_tables(self):
         """The precomputed pose tables under the pose cache folder (None without a cache folder, or
@@ -701,8 +710,7 @@ class FrameDataset(Dataset):
                 return None
             from dataloaders.pose_table import PoseTables
             self._pose_tables = PoseTables(self.config.pose_cache_dir, self.config.pose_method,
-                                           None if self._sparsify is None else self._sparsify.tag,
-                                           estimator.settings())
+                                           self.sparsify_tag, estimator.settings())
         return self._pose_tables
 
     def _get_pose_estimator(self):

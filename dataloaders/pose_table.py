@@ -447,7 +447,7 @@ def precompute_tables(dataset, workers: int = 1, chunk_frames: int = 32, progres
     estimator = dataset._get_pose_estimator()
     if not hasattr(estimator, "settings"):
         raise ValueError(f"the dataset's pose estimator {type(estimator).__name__} is not a PoseEstimator")
-    tag = None if dataset._sparsify is None else dataset._sparsify.tag
+    tag = dataset.sparsify_tag
     folder = Path(config.pose_cache_dir) / TABLE_DIR
     folder.mkdir(parents=True, exist_ok=True)
     lock = _table_lock(folder)

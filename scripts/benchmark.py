@@ -145,6 +145,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--json-out", type=Path, default=None, help="also write the JSON object to this file")
     parser.add_argument("--worker-spec", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.json_out is not None:  # before the benchmark, not after it
+        import helper
+        try:
+            helper.check_output_file(args.json_out, "--json-out")
+        except helper.WriteError as exc:
+            parser.error(str(exc))
     _check_args(parser, args)
     return args
 

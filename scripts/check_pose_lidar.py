@@ -48,6 +48,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--stride", type=int, default=4, help="frames between window starts")
     parser.add_argument("--out", type=Path, help="also write the JSON summary here")
     args = parser.parse_args(argv)
+    if args.out is not None:  # before the windows are computed, not after
+        import helper
+        try:
+            helper.check_output_file(args.out, "--out")
+        except helper.WriteError as exc:
+            parser.error(str(exc))
     if args.step < 1 or args.window < args.step or args.window % args.step:
         parser.error(f"--window ({args.window}) must be a positive multiple of --step ({args.step})")
     if args.stride < 1:

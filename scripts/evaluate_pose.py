@@ -316,14 +316,35 @@ def finite_or_none(value):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Bad input (a missing folder, a folder without the synthetic poses, --max-pairs < 1, an --out that cannot
+    be written) is one line, rc 2; the folders and --out are checked before any pose is estimated."""
     args = parse_args(argv)
     summary = {"method": args.method, "offsets": args.offsets}
-    if args.data_folder is not None:
-        summary["synthetic"] = evaluate_synthetic(args)
-    if args.realdata is not None:
-        summary["real"] = evaluate_real(args)
-    if args.timing_pairs > 0:
-        summary["timing"] = time_methods(args)
+    try:
+        for name in ("data_folder", "realdata"):
+            folder = getattr(args, name)
+            if folder is not None and not Path(folder).is_dir():
+                raise ValueError(f"--{name.replace('_', '-')} {folder}: no such folder")
+        for name in ("max_pairs", "timing_pairs"):
+            value = getattr(args, name, None)
+            least = 1 if name == "max_pairs" else 0
+            if value is not None and value < least:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {value}")
+        if args.out is not None:
+            import helper
+            helper.check_writable(Path(args.out).parent)
+            if Path(args.out).is_dir():
+                raise ValueError(f"--out {args.out} is a folder; give a .json file name")
+        if args.data_folder is not None:
+            summary["synthetic"] = evaluate_synthetic(args)
+        if args.realdata is not None:
+            summary["real"] = evaluate_real(args)
+        if args.timing_pairs > 0:
+            summary["timing"] = time_methods(args)
+    except (ValueError, OSError, KeyError) as exc:
+        print(f"evaluate_pose.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+              file=sys.stderr)
+        return 2
     text = json.dumps(finite_or_none(summary), indent=2, allow_nan=False)
     print(text)
     if args.out is not None:

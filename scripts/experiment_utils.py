@@ -114,7 +114,9 @@ def data_args(scale: str, data_folder: Path | None, cache_dir: Path | None) -> l
     """main.py options naming the dataset: --data-folder (paper scale: required) or the synthetic --cache-dir."""
     if scale == "paper":
         if data_folder is None:
-            raise SystemExit("--scale paper needs --data-folder KITTI_ROOT (official depth-completion layout)")
+            print("error: --scale paper needs --data-folder KITTI_ROOT (official depth-completion layout)",
+                  file=sys.stderr)
+            raise SystemExit(2)
         return ["--data-folder", str(data_folder)]
     if data_folder is not None:
         return ["--data-folder", str(data_folder)]
@@ -153,6 +155,9 @@ def base_parser(description: str, experiment: str, cpu_defaults: Mapping[str, in
                         help="cpu scale: crop of the evaluation frames (default: the whole frame)")
     parser.add_argument("--threads", type=int, default=2,
                         help="cpu scale: torch threads of every run (default 2; 1 when two scripts share 2 cores)")
+    parser.add_argument("--pose-cache", type=Path, default=None,
+                        help="PnP pose cache of the photometric runs (default OUT/pose_cache); give the folder "
+                             "scripts/precompute_poses.py filled (e.g. DATA/pose_cache) to use its tables")
     parser.add_argument("--publish", type=Path, default=None,
                         help="also copy the tables and plots to this folder (e.g. docs/results)")
     return parser
@@ -180,7 +185,18 @@ def resolve_scale(args: argparse.Namespace, cpu_defaults: Mapping[str, int]) -> 
 
 
 def output_folder(args: argparse.Namespace, experiment: str) -> Path:
-    return args.out if args.out is not None else Path("results") / "reproduction" / f"{experiment}-{args.scale}"
+    """OUT (default results/reproduction/EXPERIMENT-SCALE); it and --publish must be writable folders, checked
+    before any run (one line, rc 2): they are written after hours of training."""
+    import helper
+    out = args.out if args.out is not None else Path("results") / "reproduction" / f"{experiment}-{args.scale}"
+    try:
+        for folder in (out, getattr(args, "publish", None)):
+            if folder is not None:
+                helper.check_writable(folder)
+    except helper.WriteError as exc:
+        print(f"reproduction ({experiment}): error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return out
 
 
 # ============================================================================ running
@@ -243,22 +259,29 @@ class Runner:
         last = run_dir / "last.pth"
         eval_argv = ["--evaluate", str(last), *self.data, *eval_args, "--val", val,
                      "--eval-out", str(run_dir / "eval")]
+        train_argv = [*self.data, *train_args, "--val", val, "--result-dir", str(self.runs_dir), "--run-name", name]
+        argv_path = self.runs_dir / f".{name}.train_argv.json"  # what the run folder is trained with (beside it:
+        # main.py names a run folder that exists otherwise)
+        trained_with = read_json(argv_path).get("train_argv") if argv_path.is_file() else None
         if result_path.is_file():
             done = read_json(result_path)
-            if done.get("eval_argv") == eval_argv:
+            if done.get("train_argv") != train_argv:  # another seed, budget or data: its numbers are not these
+                self.log(f"[retrain] {name}: the training options changed")
+            elif done.get("eval_argv") == eval_argv:
                 self.log(f"[skip] {name}: {result_path} exists")
                 return done
-            self.log(f"[re-evaluate] {name}: the evaluation options changed")
-            return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val)
+            else:
+                self.log(f"[re-evaluate] {name}: the evaluation options changed")
+                return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val)
         import main
-        train_argv = [*self.data, *train_args, "--val", val, "--result-dir", str(self.runs_dir), "--run-name", name]
         start = time.perf_counter()
-        if last.is_file():
+        if last.is_file() and trained_with == train_argv and not result_path.is_file():
             self.log(f"[resume] {name}")
             rc = main.main(["--resume", str(last), "--no-progress"])
         else:
-            if run_dir.exists():  # killed before its first checkpoint: start over
+            if run_dir.exists():  # killed before its first checkpoint, or trained otherwise: start over
                 shutil.rmtree(run_dir)
+            write_json(argv_path, {"train_argv": train_argv})
             self.log(f"[train] {name}: main.py {command_line(train_argv)}")
             rc = main.main(train_argv)
         if rc != 0:

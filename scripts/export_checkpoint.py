@@ -26,8 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import helper
     try:
+        helper.check_output_file(args.out, "out")
         state = helper.load_checkpoint(args.checkpoint)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, helper.WriteError) as exc:
         parser.error(str(exc))
     if "model" not in state or "model_config" not in state:
         parser.error(f"{args.checkpoint} holds no network (model / model_config missing)")
@@ -40,7 +41,10 @@ def main(argv: list[str] | None = None) -> int:
             "trained_on": trained_on,
             "metrics": state.get("metrics", {}), "step": state.get("step"), "note": args.note,
             "torch_version": state.get("torch_version")}
-    helper.save_checkpoint(args.out, slim)
+    try:
+        helper.save_checkpoint(args.out, slim)
+    except helper.WriteError as exc:  # a full disk: one line, nothing half-written
+        parser.error(str(exc))
     print(f"{args.out}: {args.out.stat().st_size / 1e6:.1f} MB (weights of {args.checkpoint}, step {slim['step']})")
     return 0
 

@@ -95,9 +95,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def dataset_root(name: str, args: argparse.Namespace) -> Path:
     """The synthetic set of ``name`` ('static' = the default set, 'moving' = with moving cars)."""
-    from synthetic import SyntheticConfig, ensure_synthetic_dataset
+    from synthetic import SyntheticConfig, ensure_synthetic_dataset, synthetic_dataset_status
     config = SyntheticConfig(moving_cars=args.moving_cars if name == "moving" else 0)
     cache = args.cache_dir or options.default_cache_dir()
+    if args.dry_run:  # print the commands, generate nothing
+        return synthetic_dataset_status(cache, config)[0]
     print(f"[{name}] synthetic set (moving_cars={config.moving_cars}) in {cache} (generated on first use)",
           flush=True)
     return ensure_synthetic_dataset(cache, config)
@@ -149,12 +151,16 @@ def step_times(train_rows: list[dict[str, str]]) -> dict[str, float]:
 def run_variant(dataset: str, variant: str, data_folder: Path, args: argparse.Namespace) -> dict:
     """Train one variant (unless its result JSON exists) and return its result record."""
     result_path = args.out / f"{dataset}__{variant}.json"
-    if result_path.is_file():
-        print(f"[{dataset}/{variant}] done before: {result_path}", flush=True)
-        return json.loads(result_path.read_text())
     result_dir = args.result_dir / dataset
     run_dir = result_dir / variant
     argv = train_argv(data_folder, result_dir, variant, args)
+    if result_path.is_file():
+        done = json.loads(result_path.read_text())
+        if done.get("argv") == argv:
+            print(f"[{dataset}/{variant}] done before: {result_path}", flush=True)
+            return done
+        print(f"[{dataset}/{variant}] {result_path} was trained with other options (give another --out to keep "
+              "both): training again", flush=True)
     if args.dry_run:
         print("python main.py " + " ".join(argv))
         return {}

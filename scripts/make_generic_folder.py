@@ -47,6 +47,9 @@ def first_drive(synthetic_root: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     root = args.synthetic_root
+    if args.out.exists() and not args.out.is_dir():
+        print(f"error: --out {args.out} is a file, not a folder", file=sys.stderr)
+        return 2
     try:
         if root is None:
             from options import default_cache_dir
@@ -55,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         drive = args.drive or first_drive(root)
         summary = export_generic_folder_from_synthetic(root, drive, args.out, camera=args.camera,
                                                        sparse_format=args.sparse_format)
-    except (FileNotFoundError, ValueError) as exc:
+    except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{args.out}: {summary['n_frames']} frames of {drive} ({summary['source']}), "

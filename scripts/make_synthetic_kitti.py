@@ -30,23 +30,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
+    """Bad input (a setting out of range, an --out that is a file or not empty) is one line, rc 2, before
+    anything is generated."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from synthetic import KITTI_HW, SyntheticConfig, generate_dataset
 
     args = parse_args(argv)
     height, width = KITTI_HW if args.kitti_size else (args.height, args.width)
-    config = SyntheticConfig(n_drives=args.drives, n_frames=args.frames, height=height, width=width,
-                             seed=args.seed, moving_cars=args.moving_cars, stereo=args.stereo,
-                             velodyne_bin=args.velodyne_bin, workers=args.workers)
-    start = time.perf_counter()
-    info = generate_dataset(args.out, config)
+    try:
+        config = SyntheticConfig(n_drives=args.drives, n_frames=args.frames, height=height, width=width,
+                                 seed=args.seed, moving_cars=args.moving_cars, stereo=args.stereo,
+                                 velodyne_bin=args.velodyne_bin, workers=args.workers)
+        if args.out.exists() and not args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a file, not a folder")
+        start = time.perf_counter()
+        info = generate_dataset(args.out, config)
+    except (ValueError, OSError) as exc:
+        print(f"make_synthetic_kitti.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+              file=sys.stderr)
+        return 2
     elapsed = time.perf_counter() - start
     print(f"wrote {args.out} in {elapsed:.1f} s: {args.drives} drives x {args.frames} frames, "
           f"{height} x {width}, {info['n_val_selection']} val_selection + {info['n_test_anonymous']} test frames")
     print("lidar:", json.dumps(info["lidar"]))
     print("densities (valid-pixel fractions):", json.dumps(info["densities"], indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -35,7 +35,7 @@ FORWARDED = {"data_folder": "--data-folder", "data_layout": "--data-layout", "ra
              "cache_dir": "--cache-dir", "result_dir": "--result-dir", "pose_cache": "--pose-cache",
              "projection_cache": "--projection-cache", "drives": "--drives", "val_fraction": "--val-fraction",
              "near_window": "--near-window", "pose_method": "--pose-method", "cameras": "--cameras",
-             "sparsify": "--sparsify", "max_train_samples": "--max-train-samples",
+             "sparsify": "--sparsify", "seed": "--seed", "max_train_samples": "--max-train-samples",
              "static_translation": "--static-translation", "static_parallax": "--static-parallax"}
 
 
@@ -57,6 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     data.add_argument("--pose-method", choices=("sift", "orb"), help="PnP features (default sift)")
     data.add_argument("--cameras", nargs="+", metavar="CAM", help="cameras (default: the loader's, both)")
     data.add_argument("--sparsify", metavar="SPEC", help="thinned input LiDAR (its poses are other poses)")
+    data.add_argument("--seed", type=int, help="the training's --seed: it draws the points of --sparsify uniform:N")
     data.add_argument("--max-train-samples", type=int, help="only N training samples, evenly spaced")
     data.add_argument("--static-translation", type=float, help="metres: the loader's static-pair translation "
                                                                "rule (for the summary's count of static pairs)")
@@ -71,6 +72,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     run.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     run.add_argument("--json-out", type=Path, help="also write the summary as JSON here")
     args = parser.parse_args(argv)
+    import helper
+    try:  # before any pose is estimated
+        if args.json_out is not None:
+            helper.check_output_file(args.json_out, "--json-out")
+        if args.pose_cache is not None:
+            helper.check_writable(args.pose_cache)
+    except helper.WriteError as exc:
+        parser.error(str(exc))
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     if args.chunk_frames < 1:

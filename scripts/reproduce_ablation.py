@@ -56,6 +56,43 @@ PAPER_TABLE2 = {
     },
 }
 
+# At --scale paper the rows are the paper's own (d: ResNet-34 at F1 = 32; gd: Gray, ResNet-34, F1 = 64), so each
+# row's paper cell is the same setting's number ("-": a row the paper does not have).
+PAPER_TABLE2_PAPER_SCALE = {
+    'd': {
+        'base': '991.35 (first row)',
+        'loss_l1': '1170.58 (L1)',
+        'resnet18': '1003.78 (ResNet-18)',
+        'no_skip': '1060.64 (no skips)',
+        'width_half': '1015.20 (F1 = 16)',
+        'width_quarter': '-',
+        'pairs4': '996.02 (4 pairs)',
+        'pairs3': '1005.94 (3 pairs)',
+        'maxpool': '1045.06 (max-pool)',
+        'dropout_wd': '1002.43 (dropout & wd)',
+    },
+    'gd': {
+        'base': '856.75 (first row, Gray)',
+        'loss_l1': '-',
+        'resnet18': '875.48 (ResNet-18)',
+        'no_skip': '1070.79 (no skips)',
+        'width_half': '-',
+        'width_quarter': '-',
+        'pairs4': '857.15 (4 pairs)',
+        'pairs3': '857.45 (3 pairs)',
+        'maxpool': '859.53 (max-pool)',
+        'dropout_wd': '-',
+        'split_half': '868.97 (split 32/32)',
+        'split_narrow': '887.47 (8/24, F1 = 32)',
+        'rgb': '859.53 (RGB)',
+    },
+}
+
+
+def paper_column(scale_name: str) -> dict:
+    """The paper's Table 2 numbers keyed by this scale's row names."""
+    return PAPER_TABLE2_PAPER_SCALE if scale_name == "paper" else PAPER_TABLE2
+
 
 def base_setting(modality: str, layers: int, width: int) -> dict:
     """The first row: L2 loss, skips, 5 pairs, no max-pool, no regularisation, grey image for 'gd'."""
@@ -139,6 +176,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     scale = xu.resolve_scale(args, CPU_DEFAULTS)
     inputs = args.inputs or (["d"] if args.scale == "cpu" else ["d", "gd"])
+    if args.rows:  # a misspelt row would silently train the base row alone
+        known = {name for modality in inputs for name, _ in grid(modality, scale.layers, base_width(scale, modality))}
+        unknown = sorted(set(args.rows) - known)
+        if unknown:
+            parser.error(f"--rows {' '.join(unknown)}: not a row at --scale {args.scale} (rows: {' '.join(sorted(known))})")
     out = xu.output_folder(args, "ablation")
     timer = xu.Timer()
     runner = xu.Runner(out, xu.data_args(args.scale, args.data_folder, args.cache_dir))
@@ -179,7 +221,7 @@ def write_table(folder: Path, results: dict, baselines: dict, inputs, scale: xu.
             cells = setting_cells(setting) + xu.metric_cells(regions.get("gt"))
             if has_dense:
                 cells += [xu.fmt((regions.get("dense") or {}).get("rmse")), xu.fmt((regions.get("top") or {}).get("rmse"))]
-            table.append(cells + [PAPER_TABLE2.get(modality, {}).get(row_name(key), "-")])
+            table.append(cells + [paper_column(args.scale).get(modality, {}).get(row_name(key), "-")])
         table = xu.blank_repeats(table, columns=range(1, len(COLUMNS)))
         lines += [f"## input {modality}", "",
                   xu.markdown_table([*COLUMNS, *metric_headers, *extra_headers, "paper, KITTI val RMSE"], table,

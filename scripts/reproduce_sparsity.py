@@ -80,11 +80,13 @@ def main(argv: list[str] | None = None) -> int:
                 name = f"{mode.replace('+', '_')}-{modality}-{spec_name(spec)}"
                 train = [*scale.train_args, "-m", mode, "-i", modality, "--seed", str(args.seed), *sparsify_flag(spec)]
                 if mode != "dense":
-                    cache = out / "pose_cache" / spec_name(spec)
+                    # one folder per level unless --pose-cache names a shared one (its keys and tables name the
+                    # thinning already, so precompute_poses.py's tables are found there)
+                    cache = args.pose_cache or out / "pose_cache" / spec_name(spec)
                     train += ["--pose-cache", str(cache)]
                 runs[name] = runner.train_and_evaluate(name, train, sparsify_args(spec, scale), val)
                 if mode != "dense":
-                    pnp[f"{modality}-{spec_name(spec)}"] = xu.pnp_success_rate(out / "pose_cache" / spec_name(spec))
+                    pnp[f"{modality}-{spec_name(spec)}"] = xu.pnp_success_rate(cache)
     curves = build_curves(runs, baselines, levels, n_total, sup_inputs, self_inputs)
     files = write_results(out / "results", curves, runs, baselines, pnp, levels, n_total, scale, args,
                           timer.elapsed(), argv)
@@ -102,17 +104,21 @@ def sparsify_args(spec: str | None, scale: xu.Scale) -> list[str]:
 
 
 def check_beam_count(args, data: list[str], n_total: int) -> None:
-    """On the synthetic set, --beams-total must be the generated LiDAR's beam count."""
-    if args.scale != "cpu" or args.data_folder is not None:
-        return
+    """On a synthetic set (the embedded one or any --data-folder the generator wrote, e.g. --kitti-size),
+    --beams-total must be the generated LiDAR's beam count: with another, "beams:K" keeps K of the real count
+    and the level labels would lie. One line, rc 2, before any run."""
     import wiring
     import options
     from dataloaders.kitti_loader import synthetic_beam_count
-    root = wiring.resolve_data_folder(options.parse_args(data))
-    n_beams = synthetic_beam_count(Path(root))
+    if args.scale != "cpu" and args.data_folder is None:
+        return
+    root = Path(args.data_folder) if args.data_folder is not None else \
+        wiring.resolve_data_folder(options.parse_args(data))
+    n_beams = synthetic_beam_count(root) if root.is_dir() else None
     if n_beams is not None and n_beams != n_total:
-        raise SystemExit(f"the synthetic set in {root} has {n_beams} beams; pass --beams-total {n_beams} "
-                         f"(and --levels within it)")
+        print(f"reproduce_sparsity.py: error: the synthetic set in {root} has {n_beams} beams; pass "
+              f"--beams-total {n_beams} (and --levels within it)", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def build_curves(runs: dict, baselines: dict, levels, n_total: int, sup_inputs, self_inputs) -> list[dict]:

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     out = xu.output_folder(args, "table3")
     timer = xu.Timer()
     runner = xu.Runner(out, xu.data_args(args.scale, args.data_folder, args.cache_dir))
-    pose_cache = out / "pose_cache"
+    pose_cache = args.pose_cache or out / "pose_cache"
     runs = {}
     for key, mode, _, _, extra in METHODS:
         train = [*scale.train_args, "-m", mode, "-i", "rgbd", "--seed", str(args.seed), "--pose-cache", str(pose_cache),

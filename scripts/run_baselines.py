@@ -24,17 +24,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val", choices=("select", "full"), default="select",
                         help="validation selection (default) or the full val split")
     parser.add_argument("--sparsify", nargs="+", default=None, metavar="SPEC",
-                        help="also evaluate with thinned input, e.g. beams:8 uniform_match_beams:8")
+                        help="also evaluate with thinned input, e.g. beams:8 uniform_match_beams:8 (beam kinds on "
+                             "the synthetic set: with --val full)")
     args = parser.parse_args(argv)
+    import options
+    from wiring import InputError
+    for spec in args.sparsify or []:  # every spec before the first evaluation
+        if not options.SPARSIFY_SPEC.match(spec):
+            parser.error(f"--sparsify {spec!r}: expected beams:K, uniform:N or uniform_match_beams:K (counts >= 1)")
+    synthetic = args.data_folder is None or (Path(args.data_folder) / "dataset_info.json").is_file()
+    if args.sparsify and any(spec.startswith("beams") or "match_beams" in spec for spec in args.sparsify) \
+            and args.val == "select" and synthetic:
+        parser.error("--sparsify beams:K on the synthetic set needs its beam-index images, which only the full "
+                     "val split has: add --val full")
     scale = xu.resolve_scale(args, CPU_DEFAULTS)
     out = xu.output_folder(args, "baselines")
     timer = xu.Timer()
     runner = xu.Runner(out, xu.data_args(args.scale, args.data_folder, args.cache_dir))
-    results = {"full": runner.baselines(f"baselines-{args.val}-full", scale.eval_args, args.val)}
-    for spec in args.sparsify or []:
-        name = spec.replace(":", "")
-        results[name] = runner.baselines(f"baselines-{args.val}-{name}", [*scale.eval_args, "--sparsify", spec],
-                                         args.val)
+    try:
+        results = {"full": runner.baselines(f"baselines-{args.val}-full", scale.eval_args, args.val)}
+        for spec in args.sparsify or []:
+            name = spec.replace(":", "")
+            results[name] = runner.baselines(f"baselines-{args.val}-{name}", [*scale.eval_args, "--sparsify", spec],
+                                             args.val)
+    except InputError as exc:
+        parser.error(str(exc))
     files = write_table(out / "results", results, scale, args, timer.elapsed(), argv)
     xu.publish(files, args.publish)
     print((out / "results" / "baselines.md").read_text())

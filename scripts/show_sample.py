@@ -26,12 +26,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import helper
     import visualize
     from dataloaders.kitti_loader import KittiDepth, LoaderConfig
 
     args = parse_args(argv)
-    dataset = KittiDepth(args.data_folder, args.split, LoaderConfig(hflip=False, jitter=0.0))
-    sample = dataset[args.index]
+    try:  # bad input: one line, rc 2
+        if args.max_depth is not None and not args.max_depth > 0:
+            raise ValueError(f"--max-depth must be > 0 metres, got {args.max_depth}")
+        dataset = KittiDepth(args.data_folder, args.split, LoaderConfig(hflip=False, jitter=0.0))
+        if not 0 <= args.index < len(dataset):
+            raise ValueError(f"--index {args.index}: the {args.split} split has {len(dataset)} samples")
+        helper.check_writable(Path(args.out).parent)
+        sample = dataset[args.index]
+    except (ValueError, OSError) as exc:
+        print(f"show_sample.py: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     columns = [sample["rgb"].permute(1, 2, 0).numpy().astype(np.uint8)]
     for key in ("d", "gt", "gt_dense"):
         if key in sample:

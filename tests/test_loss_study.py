@@ -55,3 +55,21 @@ def test_table_reports_the_change_of_the_full_frame_rmse_against_the_paper():
     table = loss_study.results_table(records, "static", {"ssim": {"ratio_to_paper": 1.25, "median_s": 2.5}})
     ssim_row = next(line for line in table.splitlines() if line.startswith("| ssim "))
     assert "-15.0 %" in ssim_row and "1.25x (2.50 s)" in ssim_row
+
+
+def test_dry_run_generates_nothing_and_a_result_of_other_options_is_not_reused(tmp_path, capsys):
+    """--dry-run prints the commands without generating a synthetic set; a result JSON trained with other
+    options (the non-scaffold study's, say) is not reported as this study's."""
+    import json
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    out.mkdir()
+    args = loss_study.parse_args(["--out", str(out), "--cache-dir", str(cache), "--dry-run", "--scaffold", "ipbasic",
+                                  "--w-photo", "10"])
+    root = loss_study.dataset_root("static", args)
+    assert not cache.exists() or not list(cache.iterdir())
+    stale = {"argv": loss_study.train_argv(root, args.result_dir / "static", "paper", loss_study.parse_args([])),
+             "metrics": {"rmse": 1.0}}
+    (out / "static__paper.json").write_text(json.dumps(stale))
+    assert loss_study.run_variant("static", "paper", root, args) == {}  # dry run: the command, not the old record
+    printed = capsys.readouterr().out
+    assert "was trained with other options" in printed and "python main.py" in printed and "--scaffold ipbasic" in printed

@@ -641,8 +641,9 @@ def test_predict_and_evaluate_refuse_the_options_they_would_ignore(tiny_root, tm
                            (["--width", "16"], "--width 16 disagrees with --predict"),
                            (["--scaffold", "none"], "--scaffold none disagrees"),
                            (["--min-depth", "5"], "--min-depth 5.0 disagrees"),
-                           (["--data-folder", str(tiny_root)], "--data-folder is not used by --predict"),
-                           (["--resume", str(ckpt)], "--resume is not used by --predict")):
+                           (["--data-folder", str(tiny_root)], "--data-folder: not used by --predict"),
+                           (["--resume", str(ckpt)], "--resume: not used by --predict"),
+                           (["-c", "l1", "--w-photo", "10"], "--criterion, --w-photo: not used by --predict")):
         assert main.main(predict_argv + extra) == 2, extra
         assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

@@ -271,3 +271,16 @@ def test_non_finite_or_garbled_table_lines_count_as_missing(synthetic_root, tmp_
     assert summary["computed"] == 2 and summary["missing"] == 0  # both pairs solved again
     header, rows, _, skipped = read_table_lines(path)  # and the bad lines are gone
     assert skipped == 0 and len(rows) == 36 and header["method"] == "sift"
+
+
+def test_a_random_thinning_of_another_seed_has_its_own_poses(synthetic_root, tmp_path):
+    """--sparsify uniform:N draws its points from --seed, so its PnP poses differ per seed: the seed is part
+    of the pose keys and table names (seed 1 read the tables of seed 0's points); the beam kinds are not random."""
+    tags = {(spec, seed): photo_set(synthetic_root, tmp_path, sparsify=spec, seed=seed).sparsify_tag
+            for spec in ("uniform:700", "beams:8") for seed in (0, 1)}
+    assert tags[("uniform:700", 0)] == "uniform700" and tags[("uniform:700", 1)] == "uniform700_seed1"
+    assert tags[("beams:8", 0)] == tags[("beams:8", 1)] == "beams8"
+    dataset = photo_set(synthetic_root, tmp_path, sparsify="uniform:700", seed=1)
+    record = dataset.samples[0]
+    assert dataset.pair_key(record, record.near_frames[0]).endswith("__uniform700_seed1")
+    assert photo_set(synthetic_root, tmp_path).sparsify_tag is None

@@ -356,6 +356,23 @@ def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes
     assert logged[-2].startswith("[re-evaluate] tiny") and not any(line.startswith("[train]") for line in logged[1:])
     assert again["wall_s"]["train"] == first["wall_s"]["train"] and again["train_argv"] == first["train_argv"]
     assert again["results"]["gt"]["n_images"] == whole and again["results"]["gt"]["rmse"] != first["results"]["gt"]["rmse"]
+    other_seed = runner.train_and_evaluate("tiny", [*train, "--seed", "1"], [*common, "--crop", "32", "64"], val="select")
+    assert logged[-3].startswith("[retrain] tiny") and logged[-2].startswith("[train] tiny")  # not the seed-0 numbers
+    assert other_seed["train_argv"] != again["train_argv"] and "--seed" in other_seed["train_argv"]
     base = runner.baselines("fills", [*common, "--crop", "0", "0"], val="select")
     assert runner.baselines("fills", [*common, "--crop", "0", "0"], val="select") == base
     assert runner.baselines("fills", [*common, "--crop", "32", "64"], val="select")["argv"][-4:-2] == ["32", "64"]
+
+
+def test_ablation_paper_column_follows_the_scale_rows():
+    """At --scale paper the first row is the paper's own (ResNet-34, F1 = 32): its cell was ResNet-18's number."""
+    import reproduce_ablation as ra
+    assert ra.paper_column("paper")["d"]["base"].startswith("991.35")
+    assert ra.paper_column("paper")["d"]["resnet18"].startswith("1003.78")
+    assert ra.paper_column("paper")["d"]["width_half"].startswith("1015.20")
+    assert ra.paper_column("cpu")["d"]["base"].startswith("1003.78")
+    for scale in ("cpu", "paper"):  # every row of the grid has a cell
+        layers, names = (18, ra.PAPER_TABLE2) if scale == "cpu" else (34, ra.PAPER_TABLE2_PAPER_SCALE)
+        for modality in ("d", "gd"):
+            rows = {name for name, _ in ra.grid(modality, layers, 32 if modality == "d" else 64)}
+            assert rows <= set(ra.paper_column(scale)[modality]), (scale, modality, rows - set(names[modality]))

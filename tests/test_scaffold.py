@@ -199,6 +199,8 @@ def test_scaffold_run_evaluate_predict_and_fine_tune_from_its_weights(tiny_root,
     assert load_checkpoint(result_dir / "tune_dropout" / "last.pth")["model_config"]["min_depth"] == 2.0
     assert json.loads((result_dir / "tune_dropout" / "args.json").read_text())["dropout"] == 0.3
     assert load_checkpoint(result_dir / "tune" / "last.pth")["model_config"]["dropout"] == 0.0
+    assert main.main(["--resume", str(slim), "--no-progress"]) == 2  # exported: weights only (a KeyError once)
+    assert f"--init-from {slim}" in capsys.readouterr().err
     # --resume continues the checkpoint's network: a disagreeing network option is refused, not ignored
     assert main.main(["--resume", str(result_dir / "tune" / "last.pth"), "--pairs", "2", "--no-progress"]) == 2
     assert "--pairs disagrees with --resume" in capsys.readouterr().err
