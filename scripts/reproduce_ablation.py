@@ -59,33 +59,12 @@ PAPER_TABLE2 = {
 # At --scale paper the rows are the paper's own (d: ResNet-34 at F1 = 32; gd: Gray, ResNet-34, F1 = 64), so each
 # row's paper cell is the same setting's number ("-": a row the paper does not have).
 PAPER_TABLE2_PAPER_SCALE = {
-    'd': {
-        'base': '991.35 (first row)',
-        'loss_l1': '1170.58 (L1)',
-        'resnet18': '1003.78 (ResNet-18)',
-        'no_skip': '1060.64 (no skips)',
-        'width_half': '1015.20 (F1 = 16)',
-        'width_quarter': '-',
-        'pairs4': '996.02 (4 pairs)',
-        'pairs3': '1005.94 (3 pairs)',
-        'maxpool': '1045.06 (max-pool)',
-        'dropout_wd': '1002.43 (dropout & wd)',
-    },
-    'gd': {
-        'base': '856.75 (first row, Gray)',
-        'loss_l1': '-',
-        'resnet18': '875.48 (ResNet-18)',
-        'no_skip': '1070.79 (no skips)',
-        'width_half': '-',
-        'width_quarter': '-',
-        'pairs4': '857.15 (4 pairs)',
-        'pairs3': '857.45 (3 pairs)',
-        'maxpool': '859.53 (max-pool)',
-        'dropout_wd': '-',
-        'split_half': '868.97 (split 32/32)',
-        'split_narrow': '887.47 (8/24, F1 = 32)',
-        'rgb': '859.53 (RGB)',
-    },
+    modality: {**{row: cell for row, cell in rows.items() if row not in ("base", "resnet34")}, **changes}
+    for modality, rows, changes in (
+        ("d", PAPER_TABLE2["d"], {"base": "991.35 (first row)", "resnet18": "1003.78 (ResNet-18)",
+                                  "width_half": "1015.20 (F1 = 16)", "width_quarter": "-"}),
+        ("gd", PAPER_TABLE2["gd"], {"base": "856.75 (first row, Gray)", "resnet18": "875.48 (ResNet-18)",
+                                    "width_half": "-", "width_quarter": "-"}))
 }
 
 
