@@ -546,8 +546,11 @@ class Trainer:
         self.n_nonfinite = 0
         if self.scaler is not None:
             self.scaler.scale(total).backward()
+            scale_before = self.scaler.get_scale()
             self.scaler.step(self.optimizer)
             self.scaler.update()
+            if self.scaler.get_scale() < scale_before:  # inf / NaN gradients: the scaler skipped the step
+                return False  # so no EMA update, and the epoch's means leave it out
         else:
             total.backward()
             self.optimizer.step()

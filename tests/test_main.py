@@ -262,6 +262,21 @@ def test_non_finite_loss_skips_the_step_then_stops(tiny_root, tmp_path):
         trainer.optimise(nan_loss)
 
 
+def test_a_step_the_grad_scaler_skips_is_not_counted_as_a_step(tiny_root, tmp_path):
+    """fp16 (CUDA) training: when the GradScaler finds inf gradients it skips the step; optimise said it stepped,
+    so the weight average moved and the epoch's means counted the batch."""
+    args = options.parse_args(tiny_args(tiny_root, tmp_path, "-m", "dense", "--no-tensorboard", "--max-val-samples",
+                                        "1", "--ema-decay", "0.9"))
+    trainer = Trainer(args, CPU)
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 16)  # what --amp fp16 builds on CUDA
+    before = [p.detach().clone() for p in trainer.net.parameters()]
+    n_updates = trainer.average.state_dict()["n_updates"]
+    huge = next(trainer.net.parameters()).sum() * 1e34 + 1.0  # finite, but x 65536 in the backward: inf
+    assert torch.isfinite(huge) and not trainer.optimise(huge)
+    assert all(torch.equal(a, b) for a, b in zip(before, trainer.net.parameters()))
+    assert trainer.average.state_dict()["n_updates"] == n_updates and trainer.scaler.get_scale() < 2.0 ** 16
+
+
 # ============================================================================ end to end
 
 def test_train_evaluate_predict_end_to_end(tiny_root, tmp_path, capsys):
