@@ -265,7 +265,7 @@ def evaluated_size(dataset) -> str:
 
 DATA_PATH_OPTIONS = ("data_folder", "raw_folder", "cache_dir", "projection_cache")
 DATA_VALUE_OPTIONS = ("data_layout", "drives", "val_fraction", "holdout_fraction", "static_translation", "crop",
-                      "sparsify", "cameras")
+                      "sparsify", "cameras", "seed")  # seed: it draws the points of --sparsify uniform:N
 
 
 def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: set[str]) -> Namespace:
@@ -283,7 +283,7 @@ def _inherit_data_options(args: Namespace, saved: Mapping[str, Any], explicit: s
         if name not in explicit and name in saved:
             setattr(merged, name, saved[name])
     if "val" not in explicit:  # the run's split on the run's own data; the layout's default on other data
-        own_data = "data_folder" not in explicit and saved.get("data_folder") is not None
+        own_data = not {"data_folder", "cache_dir"} & explicit  # the run's folder (or its embedded synthetic set)
         same_layout = saved.get("data_layout", "kitti") == merged.data_layout
         merged.val = saved["val"] if own_data and same_layout and saved.get("val") else \
             options.default_val(merged.data_layout)

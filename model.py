@@ -438,7 +438,7 @@ class DepthCompletionNet(nn.Module):
         # The last conv in float32 even under --amp: its output is the depth (metres / output_scale) of
         # the paper's network, and bf16's 8 significant bits would round it to 20-40 cm steps beyond 25 m.
         with torch.autocast(x.device.type, enabled=False):
-            y = self.convtf(x.float())
+            y = self.convtf(x.to(self.convtf[0].weight.dtype))
         return y[:, :, :height, :width]
 
     def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None,

@@ -508,7 +508,8 @@ def apply_loss_preset(args: argparse.Namespace) -> None:
             and args.predict is None:
         warnings.warn(f"--w-smooth {args.w_smooth:g} has no effect with --train-mode {args.train_mode}: only the "
                       "photometric modes (photo, sparse+photo, dense+photo) have a smoothness term", stacklevel=4)
-    training = args.evaluate is None and args.predict is None
+    training = args.evaluate is None and args.predict is None and args.resume is None  # a resumed run's mode is
+    # the checkpoint's, unknown here
     if training and not args.train_mode.endswith("photo"):
         unused = [name for name in PHOTO_SWITCHES if getattr(args, name)]
         unused += [name for name, default in PHOTO_VALUE_DEFAULTS.items() if getattr(args, name) != default]
@@ -588,13 +589,13 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
-    if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo"):
+    if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo") and args.resume is None:
         raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or "
                          f"sparse+photo, not -m {args.train_mode}")
-    if args.drop_loss != "all" and args.drop_input_points == 0:
+    if args.drop_loss != "all" and args.drop_input_points == 0 and args.resume is None:
         raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
                          "none are hidden: give --drop-input-points F > 0")
-    if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
+    if args.drop_input_sampling != "fixed" and args.drop_input_points == 0 and args.resume is None:
         raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
     if not args.photo_min_parallax >= 0:
         raise ValueError(f"--photo-min-parallax must be >= 0 pixels, got {args.photo_min_parallax}")

@@ -123,7 +123,10 @@ def check_calibration_size(intrinsics: Path, camera: str, image: Path, image_hw:
     from dataloaders.calibration import image_size
     if intrinsics.is_dir() or "S_rect_" not in intrinsics.read_text():
         return
-    calib_hw = image_size(intrinsics, camera)
+    try:
+        calib_hw = image_size(intrinsics, camera)
+    except ValueError:  # no S_rect of this camera: nothing to compare (read_predict_intrinsics read its K)
+        return
     if tuple(calib_hw) != tuple(image_hw):
         raise InputError(f"--intrinsics {intrinsics}: its {camera} image is {calib_hw[0]}x{calib_hw[1]} (S_rect), "
                          f"but {image} is {image_hw[0]}x{image_hw[1]} (HxW; a crop?): give the frame's own K "

@@ -405,11 +405,11 @@ def projection_tag(P_velo_to_img: np.ndarray, image_hw: tuple[int, int], min_dep
 
 
 def scan_key(scan_path: Path) -> str:
-    """Short hash of a scan file's identity (resolved path, size, modification time): part of its cached
+    """Short hash of a scan file's identity (device, inode, size, modification time): part of its cached
     projection's name, so that two data folders sharing a --projection-cache (same drive names, same
     calibration, other scans) or a scan rewritten in place never read another scan's projection."""
-    stat = Path(scan_path).stat()
-    identity = f"{Path(scan_path).resolve()}|{stat.st_size}|{stat.st_mtime_ns}"
+    stat = os.stat(scan_path)  # follows a symlink: the file's own device, inode, size and time (no resolve())
+    identity = f"{stat.st_dev}|{stat.st_ino}|{stat.st_size}|{stat.st_mtime_ns}"
     return hashlib.sha1(identity.encode()).hexdigest()[:8]
 
 
@@ -495,14 +495,17 @@ class KittiRawDrives(_SequenceDataset):
         chosen, boundary = split_frames(sample_frames, self.split, cfg.val_fraction)
         calibration = {camera: self._calibration(drive, camera) for camera in images}
         sizes = {camera: _image_hw(frames[min(frames)]) for camera, frames in images.items()}
+        scan_keys: dict[int, str] = {}  # one stat per scan, whatever the number of cameras
 
         def record_of(camera: str, frame: int) -> RawSampleRecord:
             K, P = calibration[camera]
             frames = images[camera]
             cache = self.cache_dir / drive.name / camera / projection_tag(P, sizes[camera], DEFAULT_MIN_DEPTH_M)
+            if frame not in scan_keys:
+                scan_keys[frame] = scan_key(scans[frame])
             return RawSampleRecord(
                 name=f"{drive.name}/{camera}/{frame:010d}",
-                sparse_path=cache / f"{frame:010d}_{scan_key(scans[frame])}.png",
+                sparse_path=cache / f"{frame:010d}_{scan_keys[frame]}.png",
                 rgb_path=frames[frame], K=K, drive=drive.name, camera=camera, frame=frame,
                 raw_image_dir=drive.folder / camera / "data", scan_path=scans[frame], P_velo_to_img=P,
                 image_hw=sizes[camera], frame_paths=frames)

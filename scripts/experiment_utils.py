@@ -275,7 +275,8 @@ class Runner:
                 return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val)
         import main
         start = time.perf_counter()
-        if last.is_file() and trained_with == train_argv and not result_path.is_file():
+        legacy = trained_with is None and not argv_path.exists()  # a run folder of an older version: resume it
+        if last.is_file() and (trained_with == train_argv or legacy) and not result_path.is_file():
             self.log(f"[resume] {name}")
             rc = main.main(["--resume", str(last), "--no-progress"])
         else:

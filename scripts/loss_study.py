@@ -183,18 +183,21 @@ def run_variant(dataset: str, variant: str, data_folder: Path, args: argparse.Na
 def run_nearest(dataset: str, args: argparse.Namespace) -> dict:
     """Nearest-neighbour fill of the LiDAR (and a re-evaluation of the paper run) via main.py --evaluate."""
     result_path = args.out / f"{dataset}__nearest.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
     run_dir = args.result_dir / dataset / "paper"
     argv = ["--evaluate", str(run_dir / "last.pth"), "--baselines", "--cpu", "--no-progress", "-w", "0",
             "--threads", str(args.threads), "--max-val-samples", str(args.max_val_samples),
             "--eval-out", str(run_dir)]
+    paper_path = args.out / f"{dataset}__paper.json"
+    if result_path.is_file() and paper_path.is_file() and \
+            json.loads(result_path.read_text()).get("paper_argv") == json.loads(paper_path.read_text()).get("argv"):
+        return json.loads(result_path.read_text())  # the evaluation of this paper run
     if args.dry_run:
         print("python main.py " + " ".join(argv))
         return {}
     run_main(argv, args.result_dir / "logs" / f"{dataset}__evaluate.log")
     results = json.loads((run_dir / "eval_last_select.json").read_text())["results"]
-    record = {"dataset": dataset, "variant": "nearest", "argv": argv,
+    paper_argv = json.loads(paper_path.read_text()).get("argv") if paper_path.is_file() else None
+    record = {"dataset": dataset, "variant": "nearest", "argv": argv, "paper_argv": paper_argv,
               "metrics": _flatten(results["nearest"]), "paper_reevaluated": _flatten(results["model"])}
     result_path.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     return record

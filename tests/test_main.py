@@ -787,3 +787,24 @@ def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main.main(evaluate_argv + ["--crop", "0", "64"])
     assert "--crop sizes must be >= 1" in capsys.readouterr().err
+
+
+def test_options_of_a_resumed_run_are_checked_against_its_mode_not_the_defaults():
+    """-m is the checkpoint's on --resume: --drop-loss dropped (a sparse run's) is not refused for -m dense."""
+    args = options.parse_args(["--resume", "r/last.pth", "--drop-loss", "dropped"])
+    assert args.drop_loss == "dropped"
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        options.parse_args(["--resume", "r/last.pth", "--photo-min-reproj"])  # no "no effect with dense" warning
+
+
+def test_evaluate_keeps_the_val_split_of_a_run_on_the_embedded_synthetic_set():
+    """No --data-folder (the embedded set): the run's --val full is still its own data's split."""
+    saved = helper.to_jsonable(vars(options.parse_args(["-m", "sparse+photo", "--val", "full", "--seed", "3"])))
+    argv = ["--evaluate", "x.pth", "--baselines"]
+    merged = evaluate._inherit_data_options(options.parse_args(argv), saved, options.explicit_options(argv))
+    assert merged.val == "full" and merged.seed == 3
+    argv = ["--evaluate", "x.pth", "--data-folder", "/data/kitti"]  # other data: the layout's default split
+    merged = evaluate._inherit_data_options(options.parse_args(argv), saved, options.explicit_options(argv))
+    assert merged.val == "select"
