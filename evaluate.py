@@ -199,10 +199,11 @@ def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     """Metrics of a checkpoint on --val (table + JSON + markdown), or a --test submission folder."""
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     net, state = load_model(args.evaluate, device)
-    check_network_options(args, options.explicit_options(argv), net.to_config(), "--evaluate", args.evaluate)
+    explicit = options.explicit_options(argv)
+    check_network_options(args, explicit, net.to_config(), "--evaluate", args.evaluate)
     check_keep_lidar(args, net.modality)
     try:
-        args = _inherit_data_options(args, state.get("args", {}), options.explicit_options(argv))
+        args = _inherit_data_options(args, state.get("args", {}), explicit)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     data_folder = resolve_data_folder(args)

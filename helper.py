@@ -105,6 +105,19 @@ def check_writable(folder: str | os.PathLike) -> None:
         raise write_failure(folder, exc, "write in") from None
 
 
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` in one line; for an error re-raised from a DataLoader worker (whose message
+    is the worker's whole traceback) the original error's last line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if len(lines) > 1 and "DataLoader worker" in lines[0]:
+        last = lines[-1]
+        name, _, message = last.partition(": ")
+        return message if message and name.replace(".", "").replace("_", "").isalnum() else last
+    return lines[0]
+
+
 def check_output_file(path: str | os.PathLike, option: str) -> None:
     """A file that will be written after long work: ``WriteError`` naming ``option`` now if ``path`` is a
     folder or its folder cannot be written (it is created if needed)."""

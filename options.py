@@ -438,6 +438,7 @@ def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]
 def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     """Resolve defaults that depend on other options; ValueError naming the option when inconsistent."""
     _check_actions(args)
+    _warn_ignored_options(args)
     apply_loss_preset(args)
     _check_ranges(args)
     check_layout(args)
@@ -500,10 +501,9 @@ PHOTO_SWITCHES = ("photo_ssim", "photo_min_reproj", "photo_automask")
 PHOTO_VALUE_DEFAULTS = {"photo_region": "all", "photo_min_parallax": 0.0, "photo_automask_region": "all"}
 
 
-def apply_loss_preset(args: argparse.Namespace) -> None:
-    """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth,
-    --w-smooth and --drop-input-points (an explicit value wins over the preset's)."""
-    preset = LOSS_PRESETS[args.loss_preset]
+def _warn_ignored_options(args: argparse.Namespace) -> None:
+    """Name in a warning the loss options the train mode has no term for (before --loss-preset fills in its
+    own switches, which are not the user's)."""
     if args.w_smooth is not None and not args.train_mode.endswith("photo") and args.evaluate is None \
             and args.predict is None:
         warnings.warn(f"--w-smooth {args.w_smooth:g} has no effect with --train-mode {args.train_mode}: only the "
@@ -520,6 +520,12 @@ def apply_loss_preset(args: argparse.Namespace) -> None:
     if training and args.sparse_outlier_removal and args.train_mode not in ("sparse", "sparse+photo"):
         warnings.warn(f"--sparse-outlier-removal has no effect with --train-mode {args.train_mode}: it cleans the "
                       "LiDAR target of the sparse modes (sparse, sparse+photo)", stacklevel=4)
+
+
+def apply_loss_preset(args: argparse.Namespace) -> None:
+    """Turn on the switches of --loss-preset (switches given individually stay on); resolve --smooth,
+    --w-smooth and --drop-input-points (an explicit value wins over the preset's)."""
+    preset = LOSS_PRESETS[args.loss_preset]
     for name, value in preset.items():
         if isinstance(value, bool):
             setattr(args, name, getattr(args, name) or value)
@@ -589,14 +595,15 @@ def _check_ranges(args: argparse.Namespace) -> None:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 = off), got {args.ema_decay}")
     if not 0.0 <= args.drop_input_points < 1.0:
         raise ValueError(f"--drop-input-points must be in [0, 1), got {args.drop_input_points}")
-    if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo") and args.resume is None:
-        raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or "
-                         f"sparse+photo, not -m {args.train_mode}")
-    if args.drop_loss != "all" and args.drop_input_points == 0 and args.resume is None:
-        raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
-                         "none are hidden: give --drop-input-points F > 0")
-    if args.drop_input_sampling != "fixed" and args.drop_input_points == 0 and args.resume is None:
-        raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
+    if args.resume is None:  # a resumed run's mode and hidden share are the checkpoint's, unknown here
+        if args.drop_loss != "all" and args.train_mode not in ("sparse", "sparse+photo"):
+            raise ValueError(f"--drop-loss {args.drop_loss} scores hidden LiDAR points: it needs -m sparse or "
+                             f"sparse+photo, not -m {args.train_mode}")
+        if args.drop_loss != "all" and args.drop_input_points == 0:
+            raise ValueError(f"--drop-loss {args.drop_loss} scores the points hidden by --drop-input-points, and "
+                             "none are hidden: give --drop-input-points F > 0")
+        if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
+            raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
     if not args.photo_min_parallax >= 0:
         raise ValueError(f"--photo-min-parallax must be >= 0 pixels, got {args.photo_min_parallax}")
     if args.photo_automask_region != "all" and not args.photo_automask:

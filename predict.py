@@ -64,9 +64,12 @@ def pair_predict_inputs(args: Namespace, modality: str) -> list[tuple[str, Path 
     return pairs
 
 
-def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.ndarray:
-    """3 x 3 K: a 9-number file, a folder of ``<stem>.txt``, or a KITTI calib_cam_to_cam.txt."""
-    from dataloaders.calibration import read_intrinsics
+def read_predict_intrinsics(path: Path | None, stem: str, camera: str, image: Path | None = None,
+                            image_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """3 x 3 K: a 9-number file, a folder of ``<stem>.txt``, or a KITTI calib_cam_to_cam.txt. With ``image``
+    and its ``image_hw``, a calib_cam_to_cam.txt is refused for an image of another size than its ``S_rect``
+    (a val_selection crop: its K would be off by the crop)."""
+    from dataloaders.calibration import image_size, read_intrinsics
     from dataloaders.depth_io import read_intrinsics_txt
     if path is None:  # run_predict skips the point cloud without --intrinsics
         raise InputError("--intrinsics is needed for the point cloud (a 9-number K file, a folder of "
@@ -77,7 +80,8 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
     if not path.is_file():
         raise InputError(f"--intrinsics: {path} not found")
     try:
-        K = read_intrinsics(path, camera) if "P_rect_" in path.read_text() else read_intrinsics_txt(path)
+        calibration = "P_rect_" in path.read_text()
+        K = read_intrinsics(path, camera) if calibration else read_intrinsics_txt(path)
     except UnicodeDecodeError:
         raise InputError(f"--intrinsics {path}: not text (expected 9 numbers of K or a KITTI "
                          "calib_cam_to_cam.txt)") from None
@@ -85,6 +89,15 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str) -> np.nda
         raise InputError(f"--intrinsics: {exc}") from None
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
         raise InputError(f"--intrinsics {path}: K must be finite with fx, fy > 0, got {np.asarray(K).tolist()}")
+    if calibration and image_hw is not None:
+        try:
+            calib_hw = image_size(path, camera)
+        except ValueError:  # no S_rect of this camera: nothing to compare
+            return K
+        if tuple(calib_hw) != tuple(image_hw):
+            raise InputError(f"--intrinsics {path}: its {camera} image is {calib_hw[0]}x{calib_hw[1]} (S_rect), "
+                             f"but {image} is {image_hw[0]}x{image_hw[1]} (HxW; a crop?): give the frame's own K "
+                             "(a 9-number file, or a folder of <name>.txt as KITTI's val_selection_cropped/intrinsics)")
     return K
 
 
@@ -117,22 +130,6 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
                          keep_lidar=keep_lidar).cpu().numpy()[0, 0]
 
 
-def check_calibration_size(intrinsics: Path, camera: str, image: Path, image_hw: tuple[int, int]) -> None:
-    """A KITTI calib_cam_to_cam.txt describes the whole rectified image (``S_rect_0X``): on an image of
-    another size (val_selection_cropped's 352 x 1216 crops) its K is off by the crop, so refuse it."""
-    from dataloaders.calibration import image_size
-    if intrinsics.is_dir() or "S_rect_" not in intrinsics.read_text():
-        return
-    try:
-        calib_hw = image_size(intrinsics, camera)
-    except ValueError:  # no S_rect of this camera: nothing to compare (read_predict_intrinsics read its K)
-        return
-    if tuple(calib_hw) != tuple(image_hw):
-        raise InputError(f"--intrinsics {intrinsics}: its {camera} image is {calib_hw[0]}x{calib_hw[1]} (S_rect), "
-                         f"but {image} is {image_hw[0]}x{image_hw[1]} (HxW; a crop?): give the frame's own K "
-                         "(a 9-number file, or a folder of <name>.txt as KITTI's val_selection_cropped/intrinsics)")
-
-
 def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path) -> None:
     """Read every input (image, sparse depth, K) and check that they agree and that --out is writable,
     so that a bad file stops --predict before anything is written: InputError naming the file."""
@@ -160,9 +157,8 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
         if args.intrinsics is not None:
-            read_predict_intrinsics(args.intrinsics, stem, args.camera)
-            check_calibration_size(args.intrinsics, args.camera, rgb_path or sparse_path,
-                                   (rgb if rgb is not None else sparse).shape[:2])
+            read_predict_intrinsics(args.intrinsics, stem, args.camera, rgb_path or sparse_path,
+                                    (rgb if rgb is not None else sparse).shape[:2])
         if sparse is not None and not (sparse > 0).any():
             print(f"warning: {sparse_path} holds no LiDAR point: the depth there is the network's guess without "
                   "any measurement", file=sys.stderr, flush=True)

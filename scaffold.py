@@ -84,6 +84,12 @@ def n_candidates(windows: tuple[int, ...] = SELECT_WINDOWS) -> int:
     return 1 + 2 * len(windows)
 
 
+def finite_depth(sparse):
+    """The sparse depth (N x 1 x H x W metres) as the fill reads it: NaN, inf and negative values are no point (0)."""
+    import torch
+    return torch.nan_to_num(sparse, nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0)
+
+
 def local_candidates(sparse, scaffold, windows: tuple[int, ...] = SELECT_WINDOWS):
     """Candidate depths of every pixel.
 
@@ -97,7 +103,7 @@ def local_candidates(sparse, scaffold, windows: tuple[int, ...] = SELECT_WINDOWS
     """
     import torch
     import torch.nn.functional as F
-    sparse = torch.nan_to_num(sparse.to(scaffold.dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0)
+    sparse = finite_depth(sparse.to(scaffold.dtype))
     inverse = torch.where(sparse > 0, 1.0 / sparse.clamp(min=1e-3), torch.zeros_like(sparse))
     out = [scaffold]
     for size in windows:
@@ -142,7 +148,5 @@ def keep_lidar_depths(pred, sparse):
     from criteria import remove_sparse_outliers
     if pred.shape != sparse.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and sparse {tuple(sparse.shape)} must have the same shape")
-    import torch
-    finite = torch.nan_to_num(sparse.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0)  # as the fill reads it
-    kept = remove_sparse_outliers(finite)
+    kept = remove_sparse_outliers(finite_depth(sparse.float()))
     return pred.where(kept <= 0, kept.to(pred.dtype))

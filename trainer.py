@@ -761,8 +761,9 @@ def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
 
 def run_training(args: Namespace, argv: list[str] | None) -> int:
     resume_state = init_state = None
+    explicit = options.explicit_options(argv)
     if args.init_from:
-        init_state = load_init_state(args, options.explicit_options(argv))
+        init_state = load_init_state(args, explicit)
     if args.resume:
         try:
             resume_state = helper.load_checkpoint(args.resume)
@@ -773,15 +774,15 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
             raise InputError(f"--resume {args.resume}: a weights-only checkpoint (exported or shipped; no "
                              f"{', '.join(missing)}) cannot be continued: start a new run from its weights with "
                              f"--init-from {args.resume}")
-        args = options.merge_resumed_args(resume_state.get("args", {}), args, options.explicit_options(argv))
+        args = options.merge_resumed_args(resume_state.get("args", {}), args, explicit)
         if "model_config" in resume_state:
-            check_resume_network(args, options.explicit_options(argv), resume_state)
+            check_resume_network(args, explicit, resume_state)
     ctx = helper.init_distributed(args.cpu)
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     trainer = None
     try:
         try:
-            check_sync_bn(args, ctx, options.explicit_options(argv))
+            check_sync_bn(args, ctx, explicit)
             if ctx.is_main:  # before any data work: a second --resume of the run, a read-only folder stop here
                 if args.resume:
                     locks.append(lock_run_folder(Path(args.resume).resolve().parent))

@@ -18,6 +18,7 @@ import torch
 from torch.utils.data import DataLoader
 
 import helper
+from helper import one_line
 from model import DepthCompletionNet, required_keys
 
 IMAGE_KEYS = ("rgb", "g", "rgb_near")  # 4-D image tensors (channels-last candidates)
@@ -162,19 +163,6 @@ class ReadErrors:
             except (ValueError, OSError) as exc:
                 raise DataError(f"{self.what}: {one_line(exc)}") from exc
             yield batch
-
-
-def one_line(exc: BaseException) -> str:
-    """The message of ``exc`` in one line; for an error re-raised from a DataLoader worker (whose message
-    is the worker's whole traceback) the original error's last line."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if not lines:
-        return type(exc).__name__
-    if len(lines) > 1 and "DataLoader worker" in lines[0]:
-        last = lines[-1]
-        name, _, message = last.partition(": ")
-        return message if message and name.replace(".", "").replace("_", "").isalnum() else last
-    return lines[0]
 
 
 def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path, with_near: bool | None = None):

@@ -13,7 +13,7 @@ runs on any recording.
     and stored as a KITTI uint16 PNG under ``SequenceConfig.projection_cache_dir`` (atomic writes:
     safe with DataLoader workers); later epochs and runs read the PNG. The cache folder of a
     (drive, camera) is tagged with a hash of the projection matrix, image size and settings, and each map's
-    name with a hash of its scan file (path, size, time: ``scan_key``), so neither a changed calibration nor
+    name with a hash of its scan file (device, inode, size, time: ``scan_key``), so neither a changed calibration nor
     another data folder's scans sharing the cache reuse stale maps. Frames with an image but no scan (KITTI drops a
     few) are not samples but still serve as nearby frames.
 

@@ -318,6 +318,7 @@ def finite_or_none(value):
 def main(argv: list[str] | None = None) -> int:
     """Bad input (a missing folder, a folder without the synthetic poses, --max-pairs < 1, an --out that cannot
     be written) is one line, rc 2; the folders and --out are checked before any pose is estimated."""
+    import helper
     args = parse_args(argv)
     summary = {"method": args.method, "offsets": args.offsets}
     try:
@@ -331,7 +332,6 @@ def main(argv: list[str] | None = None) -> int:
             if value is not None and value < least:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {value}")
         if args.out is not None:
-            import helper
             helper.check_writable(Path(args.out).parent)
             if Path(args.out).is_dir():
                 raise ValueError(f"--out {args.out} is a folder; give a .json file name")
@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.timing_pairs > 0:
             summary["timing"] = time_methods(args)
     except (ValueError, OSError, KeyError) as exc:
-        print(f"evaluate_pose.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+        print(f"evaluate_pose.py: error: {helper.one_line(exc)}",
               file=sys.stderr)
         return 2
     text = json.dumps(finite_or_none(summary), indent=2, allow_nan=False)

@@ -34,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     """Bad input (a setting out of range, an --out that is a file or not empty) is one line, rc 2, before
     anything is generated."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import helper
     from synthetic import KITTI_HW, SyntheticConfig, generate_dataset
 
     args = parse_args(argv)
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         info = generate_dataset(args.out, config)
     except (ValueError, OSError) as exc:
-        print(f"make_synthetic_kitti.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+        print(f"make_synthetic_kitti.py: error: {helper.one_line(exc)}",
               file=sys.stderr)
         return 2
     elapsed = time.perf_counter() - start

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         helper.check_writable(Path(args.out).parent)
         sample = dataset[args.index]
     except (ValueError, OSError) as exc:
-        print(f"show_sample.py: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        print(f"show_sample.py: error: {helper.one_line(exc)}", file=sys.stderr)
         return 2
     columns = [sample["rgb"].permute(1, 2, 0).numpy().astype(np.uint8)]
     for key in ("d", "gt", "gt_dense"):

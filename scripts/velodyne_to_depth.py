@@ -17,7 +17,7 @@ if __package__ in (None, ""):
 from dataloaders.calibration import image_size, velo_to_image  # noqa: E402
 from dataloaders.depth_io import write_depth_png  # noqa: E402
 from dataloaders.velodyne import VELODYNE_POINT_BYTES, load_velodyne_bin, project_velodyne  # noqa: E402
-from helper import check_writable  # noqa: E402
+from helper import check_writable, one_line  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{out_path}: {int(valid.sum())} valid pixels ({100.0 * valid.mean():.2f} %), "
                   f"depth {depth[valid].min() if valid.any() else 0:.2f}-{depth.max():.2f} m")
     except (OSError, ValueError, KeyError) as exc:  # WriteError is an OSError
-        print(f"velodyne_to_depth.py: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+        print(f"velodyne_to_depth.py: error: {one_line(exc)}",
               file=sys.stderr)
         return 2
     return 0
