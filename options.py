@@ -406,6 +406,29 @@ def explicit_options(argv: list[str] | None = None) -> set[str]:
     return set(vars(parser.parse_args(argv)))
 
 
+# Options that change how fast or how verbosely a run goes, not what it computes (the poses of a pose cache
+# or table are the estimator's own, the loaders' randomness is seeded per sample, not per worker).
+SPEED_ONLY = ("threads", "workers", "persistent_workers", "pin_memory", "pose_cache", "projection_cache",
+              "no_progress", "print_freq", "no_tensorboard")
+
+
+def result_argv(argv: list[str]) -> list[str]:
+    """``argv`` without its ``SPEED_ONLY`` options (and their values): two command lines that agree on it
+    train the same run, so a finished one can be reused (``--threads 1`` beside another job)."""
+    parser = build_parser()
+    n_values = {flag: (0 if action.nargs == 0 else 1) for action in parser._actions if action.dest in SPEED_ONLY
+                for flag in action.option_strings}
+    kept, i = [], 0
+    while i < len(argv):
+        flag, inline_value = argv[i].split("=", 1)[0], "=" in argv[i]
+        if argv[i].startswith("-") and flag in n_values:
+            i += 1 + (0 if inline_value else n_values[flag])
+            continue
+        kept.append(argv[i])
+        i += 1
+    return kept
+
+
 # Options a resumed run takes from the command line, never from the checkpoint.
 NOT_INHERITED = {"resume", "init_from", "evaluate", "predict", "start_epoch", "test", "save_pred", "baselines",
                  "keep_lidar", "eval_out", "rgb", "sparse", "intrinsics", "out"}

@@ -228,12 +228,21 @@ def command_line(argv: Sequence[str]) -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
+def same_run(recorded: Sequence[str] | None, argv: Sequence[str]) -> bool:
+    """Whether a recorded main.py command line computes what ``argv`` does (``options.result_argv``: they
+    may differ in --threads, -w, --pose-cache and other options of speed or logging only)."""
+    import options
+    return recorded is not None and options.result_argv(list(recorded)) == options.result_argv(list(argv))
+
+
 class Runner:
     """Trains / evaluates configurations under ``out_dir/runs/<name>/`` and logs what it does.
 
     Every run's outcome is ``runs/<name>/result.json``; a run with that file is not repeated (so a
     script can be re-started after an interruption and continues where it stopped). A finished run
-    whose recorded evaluation options differ from the current ones is evaluated again, not retrained.
+    whose recorded evaluation options differ from the current ones is evaluated again, not retrained;
+    one whose training options differ is trained again, unless they differ only in options of speed or
+    logging (``same_run``: --threads, -w, --pose-cache ...).
     """
 
     def __init__(self, out_dir: Path, data: Sequence[str], log: Callable[[str], None] = print):
@@ -265,9 +274,9 @@ class Runner:
         trained_with = read_json(argv_path).get("train_argv") if argv_path.is_file() else None
         if result_path.is_file():
             done = read_json(result_path)
-            if done.get("train_argv") != train_argv:  # another seed, budget or data: its numbers are not these
+            if not same_run(done.get("train_argv"), train_argv):  # another seed, budget or data: not these numbers
                 self.log(f"[retrain] {name}: the training options changed")
-            elif done.get("eval_argv") == eval_argv:
+            elif same_run(done.get("eval_argv"), eval_argv):
                 self.log(f"[skip] {name}: {result_path} exists")
                 return done
             else:
@@ -276,7 +285,7 @@ class Runner:
         import main
         start = time.perf_counter()
         legacy = trained_with is None and not argv_path.exists()  # a run folder of an older version: resume it
-        if last.is_file() and (trained_with == train_argv or legacy) and not result_path.is_file():
+        if last.is_file() and (same_run(trained_with, train_argv) or legacy) and not result_path.is_file():
             self.log(f"[resume] {name}")
             rc = main.main(["--resume", str(last), "--no-progress"])
         else:

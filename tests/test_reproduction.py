@@ -356,6 +356,9 @@ def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes
     assert logged[-2].startswith("[re-evaluate] tiny") and not any(line.startswith("[train]") for line in logged[1:])
     assert again["wall_s"]["train"] == first["wall_s"]["train"] and again["train_argv"] == first["train_argv"]
     assert again["results"]["gt"]["n_images"] == whole and again["results"]["gt"]["rmse"] != first["results"]["gt"]["rmse"]
+    faster = [*train[:-1], "2", "--pose-cache", str(tmp_path / "poses"), "--workers=1"]  # speed only: reused
+    assert runner.train_and_evaluate("tiny", faster, [*common, "--crop", "32", "64"], val="select") == again
+    assert logged[-1].startswith("[skip] tiny")
     other_seed = runner.train_and_evaluate("tiny", [*train, "--seed", "1"], [*common, "--crop", "32", "64"], val="select")
     assert logged[-3].startswith("[retrain] tiny") and logged[-2].startswith("[train] tiny")  # not the seed-0 numbers
     assert other_seed["train_argv"] != again["train_argv"] and "--seed" in other_seed["train_argv"]
@@ -376,3 +379,12 @@ def test_ablation_paper_column_follows_the_scale_rows():
         for modality in ("d", "gd"):
             rows = {name for name, _ in ra.grid(modality, layers, 32 if modality == "d" else 64)}
             assert rows <= set(ra.paper_column(scale)[modality]), (scale, modality, rows - set(names[modality]))
+
+
+def test_result_argv_drops_only_the_options_of_speed_and_logging():
+    import options
+    argv = ["--data-folder", "D", "--threads", "1", "-w", "0", "--seed", "3", "--no-progress", "--pose-cache=P",
+            "--projection-cache", "C", "-p", "5", "--lr", "2e-4", "--persistent-workers", "--amp", "bf16"]
+    assert options.result_argv(argv) == ["--data-folder", "D", "--seed", "3", "--lr", "2e-4", "--amp", "bf16"]
+    assert xu.same_run(argv, [*options.result_argv(argv), "--threads", "2"])
+    assert not xu.same_run(argv, [*argv, "--epochs", "3"]) and not xu.same_run(None, argv)
