@@ -8,6 +8,7 @@ writes ``OUT_DIR/<stem>.png`` (metres x 256, 0 = no point) for every ``<stem>.bi
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -63,10 +64,11 @@ def main(argv: list[str] | None = None) -> int:
         for scan in scans:
             depth = project_velodyne(load_velodyne_bin(scan), P, image_hw)
             out_path = args.out / f"{scan.stem}.png"
-            write_depth_png(out_path, depth)
+            write_depth_png(out_path, depth, durable=False)  # synced once below (an fsync each: +7 ms per scan)
             valid = depth > 0
             print(f"{out_path}: {int(valid.sum())} valid pixels ({100.0 * valid.mean():.2f} %), "
                   f"depth {depth[valid].min() if valid.any() else 0:.2f}-{depth.max():.2f} m")
+        os.sync()
     except (OSError, ValueError, KeyError) as exc:  # WriteError is an OSError
         print(f"velodyne_to_depth.py: error: {one_line(exc)}",
               file=sys.stderr)
