@@ -130,11 +130,14 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
                          keep_lidar=keep_lidar).cpu().numpy()[0, 0]
 
 
-def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path) -> None:
+def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path
+                         ) -> dict[str, np.ndarray | None]:
     """Read every input (image, sparse depth, K) and check that they agree and that --out is writable,
-    so that a bad file stops --predict before anything is written: InputError naming the file."""
+    so that a bad file stops --predict before anything is written: InputError naming the file.
+    Returns {stem: its 3 x 3 K (None without --intrinsics)}."""
     from dataloaders.depth_io import read_depth_png, read_rgb
     from PIL import Image
+    Ks = {}
     for stem, rgb_path, sparse_path in pairs:
         if rgb_path is not None:
             try:
@@ -156,9 +159,8 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
         if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
-        if args.intrinsics is not None:
-            read_predict_intrinsics(args.intrinsics, stem, args.camera, rgb_path or sparse_path,
-                                    (rgb if rgb is not None else sparse).shape[:2])
+        Ks[stem] = None if args.intrinsics is None else read_predict_intrinsics(
+            args.intrinsics, stem, args.camera, rgb_path or sparse_path, (rgb if rgb is not None else sparse).shape[:2])
         if sparse is not None and not (sparse > 0).any():
             print(f"warning: {sparse_path} holds no LiDAR point: the depth there is the network's guess without "
                   "any measurement", file=sys.stderr, flush=True)
@@ -166,6 +168,7 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+    return Ks
 
 
 def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
@@ -188,17 +191,14 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
         net = net.to(memory_format=torch.channels_last)
     out = Path(args.out)
     pairs = pair_predict_inputs(args, net.modality)
-    check_predict_inputs(args, pairs, out)  # every input before the first output
+    Ks = check_predict_inputs(args, pairs, out)  # every input before the first output
     if args.intrinsics is None:
         print("no --intrinsics: writing the depth PNGs only, no .ply point clouds (for those give a 9-number K "
               "file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
     for stem, rgb_path, sparse_path in pairs:
         rgb = read_rgb(rgb_path) if rgb_path is not None else None
         sparse = read_depth_png(sparse_path) if sparse_path is not None else None
-        if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
-            raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
-                             f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
-        K = None if args.intrinsics is None else read_predict_intrinsics(args.intrinsics, stem, args.camera)
+        K = Ks[stem]
         depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device, args.keep_lidar,
                                amp_dtype, args.channels_last)
         write_depth_png(out / f"{stem}_depth.png", depth)
