@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import datetime
 import errno
 import fcntl
 import io
@@ -459,9 +460,10 @@ class DistContext:
         return self.world_size > 1
 
 
-def init_distributed(force_cpu: bool) -> DistContext:
+def init_distributed(force_cpu: bool, timeout_min: float = 60.0) -> DistContext:
     """Read RANK / WORLD_SIZE / LOCAL_RANK (torchrun), pick the device, start the process group
-    (NCCL on CUDA, gloo on CPU) when there is more than one process."""
+    (NCCL on CUDA, gloo on CPU) when there is more than one process; a collective that waits longer than
+    ``timeout_min`` minutes for a process fails."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -479,7 +481,8 @@ def init_distributed(force_cpu: bool) -> DistContext:
         # gloo_tcp_loop) live on into interpreter teardown, which then aborts now and then with
         # "terminate called without an active exception". Imported first, the defaults are None.
         import torch.distributed.nn.functional as _defaults_bound_first  # noqa: F401
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world_size)
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world_size,
+                                timeout=datetime.timedelta(minutes=timeout_min))
     return DistContext(rank=rank, world_size=world_size, local_rank=local_rank, device=device)
 
 

@@ -257,6 +257,9 @@ def _add_training_options(group) -> None:
     group.add_argument("--seed", type=int, default=0, help="random seed (process rank is added)")
     group.add_argument("--cpu", action="store_true", help="run on the CPU even if CUDA is available")
     group.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm across processes (torchrun; CUDA only)")
+    group.add_argument("--dist-timeout", type=float, default=60.0, metavar="MIN",
+                       help="torchrun: minutes a process waits for the others at a collective (rank 0 validates "
+                            "alone while they wait: NCCL's default 10 min is short for a large --val full)")
     group.add_argument("--max-nonfinite", type=int, default=10,
                        help="stop after this many consecutive non-finite losses (each is skipped)")
 
@@ -409,7 +412,7 @@ def explicit_options(argv: list[str] | None = None) -> set[str]:
 # Options that change how fast or how verbosely a run goes, not what it computes (the poses of a pose cache
 # or table are the estimator's own, the loaders' randomness is seeded per sample, not per worker).
 SPEED_ONLY = ("threads", "workers", "persistent_workers", "pin_memory", "pose_cache", "projection_cache",
-              "no_progress", "print_freq", "no_tensorboard")
+              "no_progress", "print_freq", "no_tensorboard", "dist_timeout")
 
 
 def result_argv(argv: list[str]) -> list[str]:
@@ -596,7 +599,7 @@ def _check_ranges(args: argparse.Namespace) -> None:
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
     positive = {"epochs": args.epochs, "print_freq": args.print_freq, "near_window": args.near_window,
-                "max_nonfinite": args.max_nonfinite}
+                "max_nonfinite": args.max_nonfinite, "dist_timeout": args.dist_timeout}
     for name in ("batch_size", "max_train_samples", "max_val_samples", "width", "lr_step", "threads"):
         if getattr(args, name) is not None:
             positive[name] = getattr(args, name)

@@ -149,3 +149,16 @@ def test_torchrun_command_line(tiny_root, tmp_path):
     rows = helper.CsvLog(results / "torchrun" / "train.csv").read()
     assert len(rows) == 1 and int(rows[0]["n_steps"]) == 2  # 4 frames / (2 processes x batch 1)
     assert helper.load_checkpoint(results / "torchrun" / "last.pth")["step"] == 2
+
+
+def test_the_process_group_waits_dist_timeout_minutes(monkeypatch):
+    """Rank 0 validates alone while the others wait at a barrier: NCCL's default 10 min would end a run
+    whose validation takes longer; --dist-timeout (default 60 min) sets the wait."""
+    seen = {}
+    monkeypatch.setattr(dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(dist, "init_process_group", lambda **kwargs: seen.update(kwargs))
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    helper.init_distributed(force_cpu=True, timeout_min=options.parse_args(["--dist-timeout", "90"]).dist_timeout)
+    assert seen["timeout"].total_seconds() == 90 * 60 and seen["backend"] == "gloo" and seen["rank"] == 1
+    assert options.parse_args([]).dist_timeout == 60
