@@ -145,3 +145,21 @@ def test_script_refuses_bad_input_in_one_line(stereo_set, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, err
     assert (busy / "keep.txt").read_text() == "x"
+
+
+def test_score_targets_pairs_views_with_the_gt(stereo_set, tmp_path, capsys):
+    import score_targets
+    out = tmp_path / "targets"
+    assert script.main(["--data-folder", str(stereo_set), "--out", str(out), "--val-frames", "1"]) == 0
+    capsys.readouterr()
+    assert score_targets.main(["--targets", str(out), "--gt", str(stereo_set), "--out", str(tmp_path / "s.json")]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    scores = json.loads((tmp_path / "s.json").read_text())
+    assert len(scores["views"]) == 8 and len(lines) == 9 and lines[-1].startswith("mean: targets cover")
+    row = scores["mean"]
+    assert 0.3 < row["target_coverage_of_gt"] <= 1 and row["ip_basic_rmse"] > 0
+    assert all(np.isfinite(v) for v in row.values())
+    assert score_targets.main(["--targets", str(out), "--gt", str(tmp_path / "absent")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert score_targets.main(["--targets", str(out), "--gt", str(tmp_path)]) == 2
+    assert "has a GT in" in capsys.readouterr().err
