@@ -44,10 +44,15 @@ class StereoSettings:
     """window: px, the patch the photometric error is averaged over; spread: a pixel's candidates must
     span more than this ratio (farthest / nearest) for the stereo pick to replace the fill (below it
     they agree and the fill is the target); margin: the picked candidate's patch error must be below
-    ``1 - margin`` times the fill's (else no target there: the images do not tell them apart)."""
+    ``1 - margin`` times the fill's (else no target there: the images do not tell them apart);
+    lr_tolerance: with both cameras' targets (``stereo_pair_targets``), a pick that moves the fill by more
+    than 10 % must land in the other camera on a target depth within this relative tolerance of its own
+    (the left-right check of stereo matching: a pixel the other camera cannot see has no true match, and
+    its pick is noise; 0 = no check)."""
     window: int = 9
     spread: float = 1.1
     margin: float = 0.1
+    lr_tolerance: float = 0.1
 
     def __post_init__(self):
         if self.window < 1 or self.window % 2 == 0:
@@ -56,6 +61,8 @@ class StereoSettings:
             raise ValueError(f"spread must be >= 1, got {self.spread}")
         if not 0.0 <= self.margin < 1.0:
             raise ValueError(f"margin must be in [0, 1), got {self.margin}")
+        if not 0.0 <= self.lr_tolerance < 1.0:
+            raise ValueError(f"lr_tolerance must be in [0, 1) (0 = no left-right check), got {self.lr_tolerance}")
 
 
 @torch.no_grad()
@@ -73,9 +80,16 @@ def stereo_targets(rgb: torch.Tensor, rgb_other: torch.Tensor, sparse: torch.Ten
         through a nearer surface (``remove_sparse_outliers``); elsewhere the stereo pick where the
         candidates disagree and the images decide, the fill where they agree; no target where the warp
         of any candidate leaves the other image (or where the images cannot decide between disagreeing
-        candidates). Counts: shares of the pixels with each kind of target ("lidar", "picked", "kept_fill",
-        "none") and "changed" (picked and more than 10 % away from the fill).
+        candidates). Counts: shares of the pixels with each kind of target: "lidar", "picked" (a candidate
+        other than the fill), "kept_fill" (the fill: the candidates agree, or the fill matched best),
+        "none"; and "changed" (a target more than 10 % away from the fill, LiDAR points aside).
     """
+    target, fill, _ = _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold)
+    return target, _shares(target, fill, sparse)
+
+
+def _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold):
+    """(target, fill, picked-pixel mask) of ``stereo_targets``, each ``N x 1 x H x W``."""
     n_batch = rgb.shape[0]
     K = torch.as_tensor(K, dtype=torch.float32).expand(n_batch, 3, 3)
     T = torch.as_tensor(T_cur_to_other, dtype=torch.float32).expand(n_batch, 4, 4)
@@ -102,9 +116,71 @@ def stereo_targets(rgb: torch.Tensor, rgb_other: torch.Tensor, sparse: torch.Ten
     target = torch.where(has_lidar, lidar, torch.zeros_like(lidar))
     target = torch.where(use_pick, picked, target)
     target = torch.where(keep_fill, fill, target)
+    return target, fill, use_pick
+
+
+def _moved(target, fill):
+    """Pixels whose target moves the fill by more than 10 %."""
+    return (target > 0) & ((target - fill).abs() > 0.1 * fill)
+
+
+def _shares(target, fill, sparse) -> dict[str, float]:
+    """Shares of the pixels by kind of target (see ``stereo_targets``)."""
     n_pixels = float(target.numel())
-    counts = {"lidar": float(has_lidar.sum()) / n_pixels, "picked": float(use_pick.sum()) / n_pixels,
-              "kept_fill": float(keep_fill.sum()) / n_pixels,
-              "none": float((target <= 0).sum()) / n_pixels,
-              "changed": float((use_pick & ((picked - fill).abs() > 0.1 * fill)).sum()) / n_pixels}
-    return target, counts
+    has_lidar = remove_sparse_outliers(sparse.float()) > 0
+    is_fill = (target == fill) & (target > 0) & ~has_lidar
+    return {"lidar": float(has_lidar.sum()) / n_pixels,
+            "picked": float(((target > 0) & ~has_lidar & ~is_fill).sum()) / n_pixels,
+            "kept_fill": float(is_fill.sum()) / n_pixels, "none": float((target <= 0).sum()) / n_pixels,
+            "changed": float((_moved(target, fill) & ~has_lidar).sum()) / n_pixels}
+
+
+def left_right_agree(depth: torch.Tensor, depth_other: torch.Tensor, K: torch.Tensor,
+                     T_cur_to_other: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """``N x 1 x H x W`` bool: the pixels of ``depth`` (metres, 0 = none) whose point lands, at the nearest
+    pixel of the other camera, on a ``depth_other`` within ``tolerance`` (relative) of its own depth there.
+    ``K`` ``N x 3 x 3`` or 3 x 3, ``T_cur_to_other`` ``N x 4 x 4`` or 4 x 4."""
+    from inverse_warp import backproject, project, transform_points
+    n_batch, _, height, width = depth.shape
+    K = torch.as_tensor(K, dtype=depth.dtype).expand(n_batch, 3, 3)
+    T_cur_to_other = torch.as_tensor(T_cur_to_other, dtype=depth.dtype).expand(n_batch, 4, 4)
+    pixels, z = project(transform_points(backproject(depth, K), T_cur_to_other), K)
+    u, v = pixels[:, :1].round().long(), pixels[:, 1:].round().long()
+    inside = (depth > 0) & (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    index = (v.clamp(0, height - 1) * width + u.clamp(0, width - 1)).reshape(n_batch, 1, -1)
+    seen = depth_other.reshape(n_batch, 1, -1).gather(2, index).reshape(depth.shape)
+    return inside & (seen > 0) & ((seen - z).abs() <= tolerance * z)
+
+
+@torch.no_grad()
+def stereo_pair_targets(rgb: tuple[torch.Tensor, torch.Tensor], sparse: tuple[torch.Tensor, torch.Tensor],
+                        K: torch.Tensor, T_first_to_second: torch.Tensor,
+                        settings: StereoSettings = StereoSettings(), scaffold: str = "ipbasic"
+                        ) -> list[tuple[torch.Tensor, dict[str, float]]]:
+    """``stereo_targets`` of both cameras of a rectified pair, each checked by the other, then the
+    left-right check (``settings.lr_tolerance``): a pick that moves the fill by more than 10 % and finds
+    no agreeing target in the other camera gets no target.
+
+    Args:
+        rgb, sparse: (first, second) camera's ``N x 3 x H x W`` image and ``N x 1 x H x W`` LiDAR depth.
+        T_first_to_second: ``N x 4 x 4`` (or 4 x 4), first-camera points into the second camera.
+    Returns:
+        [(target, shares)] of the first and the second camera (shares as ``stereo_targets``, plus
+        "lr_rejected": the picks the left-right check removed).
+    """
+    n_batch = rgb[0].shape[0]
+    K = torch.as_tensor(K, dtype=torch.float32).expand(n_batch, 3, 3)
+    T = torch.as_tensor(T_first_to_second, dtype=torch.float32).expand(n_batch, 4, 4)
+    poses = (T, torch.linalg.inv(T))
+    views = [_view_targets(rgb[i], rgb[1 - i], sparse[i], K, poses[i], settings, scaffold) for i in (0, 1)]
+    out = []
+    for i in (0, 1):
+        target, fill, picked = views[i]
+        rejected = torch.zeros_like(picked)
+        if settings.lr_tolerance > 0:
+            rejected = picked & _moved(target, fill) & ~left_right_agree(target, views[1 - i][0], K, poses[i],
+                                                                          settings.lr_tolerance)
+            target = torch.where(rejected, torch.zeros_like(target), target)
+        shares = _shares(target, fill, sparse[i])
+        out.append((target, {**shares, "lr_rejected": float(rejected.sum()) / float(target.numel())}))
+    return out

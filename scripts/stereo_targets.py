@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 from helper import one_line  # noqa: E402
 
 CAMERAS = ("image_02", "image_03")
-COUNT_KEYS = ("lidar", "picked", "kept_fill", "none", "changed")
+COUNT_KEYS = ("lidar", "picked", "kept_fill", "none", "changed", "lr_rejected")
 
 
 def find_stereo_frames(data: Path, raw: Path) -> list[dict]:
@@ -74,23 +74,21 @@ def frame_targets(frame: dict, settings) -> dict[str, tuple[np.ndarray, dict]]:
 
     from dataloaders.calibration import read_projection
     from dataloaders.depth_io import read_depth_png, read_rgb
-    from stereo_select import stereo_pose, stereo_targets
+    from stereo_select import stereo_pair_targets, stereo_pose
     P = {cam: read_projection(frame["calib"], cam) for cam in CAMERAS}
     images = {cam: read_rgb(frame["image"][cam]) for cam in CAMERAS}
-    out = {}
-    for cam, other in zip(CAMERAS, reversed(CAMERAS)):
-        sparse = read_depth_png(frame["lidar"][cam])
-        if sparse.shape != images[cam].shape[:2] or images[other].shape != images[cam].shape:
-            raise ValueError(f"{frame['lidar'][cam]}: {sparse.shape[0]}x{sparse.shape[1]} but the images of "
-                             f"frame {frame['frame']} are {images[cam].shape[0]}x{images[cam].shape[1]} and "
-                             f"{images[other].shape[0]}x{images[other].shape[1]} (HxW)")
-        chw = lambda rgb: torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32))[None]  # noqa: E731
-        target, shares = stereo_targets(chw(images[cam]), chw(images[other]),
-                                        torch.from_numpy(sparse.astype(np.float32))[None, None],
-                                        torch.from_numpy(P[cam][:, :3].astype(np.float32)),
-                                        torch.from_numpy(stereo_pose(P[cam], P[other]).astype(np.float32)), settings)
-        out[cam] = (target[0, 0].numpy(), shares)
-    return out
+    sparse = {cam: read_depth_png(frame["lidar"][cam]) for cam in CAMERAS}
+    for cam in CAMERAS:
+        if sparse[cam].shape != images[cam].shape[:2] or images[cam].shape != images[CAMERAS[0]].shape:
+            raise ValueError(f"{frame['lidar'][cam]}: {sparse[cam].shape[0]}x{sparse[cam].shape[1]} but the images of "
+                             f"frame {frame['frame']} are " + " and ".join(
+                                 f"{images[c].shape[0]}x{images[c].shape[1]}" for c in CAMERAS) + " (HxW)")
+    image = lambda rgb: torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32))[None]  # noqa: E731
+    depth = lambda d: torch.from_numpy(d.astype(np.float32))[None, None]  # noqa: E731
+    views = stereo_pair_targets(tuple(image(images[c]) for c in CAMERAS), tuple(depth(sparse[c]) for c in CAMERAS),
+                                torch.from_numpy(P[CAMERAS[0]][:, :3].astype(np.float32)),
+                                torch.from_numpy(stereo_pose(P[CAMERAS[0]], P[CAMERAS[1]]).astype(np.float32)), settings)
+    return {cam: (target[0, 0].numpy(), shares) for cam, (target, shares) in zip(CAMERAS, views)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,10 +103,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="candidates farther apart than this ratio disagree (the stereo pick decides)")
     parser.add_argument("--margin", type=float, default=0.1,
                         help="the pick's patch error must be below (1 - margin) x the fill's")
+    parser.add_argument("--lr-tolerance", type=float, default=0.1,
+                        help="left-right check: a pick must meet the other camera's target within this relative "
+                             "tolerance (0 = no check)")
     args = parser.parse_args(argv)
     from stereo_select import StereoSettings
     try:
-        settings = StereoSettings(window=args.window, spread=args.spread, margin=args.margin)
+        settings = StereoSettings(window=args.window, spread=args.spread, margin=args.margin,
+                                  lr_tolerance=args.lr_tolerance)
         if args.val_frames < 0:
             raise ValueError(f"--val-frames must be >= 0, got {args.val_frames}")
         raw = args.raw_folder or args.data_folder / "kitti_raw"
@@ -150,13 +152,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     mean = {k: float(np.mean([r[k] for r in records])) for k in COUNT_KEYS}
     summary = {"data_folder": str(args.data_folder), "window": args.window, "spread": args.spread,
-               "margin": args.margin, "n_frames": len(frames), "n_val_frames_per_drive": args.val_frames,
+               "margin": args.margin, "lr_tolerance": args.lr_tolerance, "n_frames": len(frames), "n_val_frames_per_drive": args.val_frames,
                "mean_shares": mean, "views": records}
     (args.out / "stereo_targets.json").write_text(json.dumps(summary, indent=1))
     print(f"{len(records)} views of {len(frames)} stereo frames -> {args.out}: targets on "
           f"{100 * (1 - mean['none']):.1f} % of the pixels (LiDAR {100 * mean['lidar']:.1f} %, stereo pick "
-          f"{100 * mean['picked']:.1f} %, of which {100 * mean['changed']:.2f} % move the fill by > 10 %; "
-          f"agreeing fill {100 * mean['kept_fill']:.1f} %)")
+          f"{100 * mean['picked']:.1f} %, the fill {100 * mean['kept_fill']:.1f} %; {100 * mean['changed']:.2f} % "
+          f"move the fill by > 10 %, {100 * mean['lr_rejected']:.2f} % failed the left-right check)")
     return 0
 
 

@@ -12,7 +12,7 @@ import torch
 
 from criteria import remove_sparse_outliers
 from scaffold import scaffold_fill
-from stereo_select import StereoSettings, stereo_pose, stereo_targets
+from stereo_select import StereoSettings, left_right_agree, stereo_pair_targets, stereo_pose, stereo_targets
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -42,9 +42,10 @@ def _texture(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
     return 127.5 + 10.0 * value
 
 
-def _scene(height: int = 80, width: int = 200):
+def _scene(height: int = 80, width: int = 200, with_right: bool = False):
     """A rectified pair of a textured wall at 30 m behind a box at 6 m, and the left camera's LiDAR on
-    every 5th row. Returns (left, right N x 3 x H x W, sparse N x 1 x H x W, true depth H x W, K, T)."""
+    every 5th row. Returns (left, right N x 3 x H x W, sparse N x 1 x H x W, true depth H x W, K, T);
+    ``with_right``: ((left, right), (sparse left, sparse right), (depth left, depth right), K, T)."""
     z_bg, z_fg = 30.0, 6.0
     box_rows, box_cols = (22, 58), (70, 130)  # in the left image
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
@@ -60,7 +61,13 @@ def _scene(height: int = 80, width: int = 200):
     K = torch.tensor([[FX, 0, CX], [0, FX, CY], [0, 0, 1]], dtype=torch.float32)
     T = torch.eye(4)
     T[0, 3] = -BASELINE
-    return image(left), image(right), torch.from_numpy(sparse.astype(np.float32))[None, None], depth, K, T
+    if not with_right:
+        return image(left), image(right), torch.from_numpy(sparse.astype(np.float32))[None, None], depth, K, T
+    depth_right = np.where(in_box_right, z_fg, z_bg)
+    sparse_right = np.zeros_like(depth)
+    sparse_right[2::5, ::2] = depth_right[2::5, ::2]
+    as_depth = lambda d: torch.from_numpy(d.astype(np.float32))[None, None]  # noqa: E731
+    return (image(left), image(right)), (as_depth(sparse), as_depth(sparse_right)), (depth, depth_right), K, T
 
 
 def test_the_other_camera_moves_the_fill_back_onto_the_wall():
@@ -84,6 +91,25 @@ def test_the_other_camera_moves_the_fill_back_onto_the_wall():
     assert shares["changed"] > 0 and abs(sum(shares[k] for k in ("lidar", "picked", "kept_fill", "none")) - 1) < 1e-6
 
 
+def test_left_right_check_drops_the_picks_the_other_camera_cannot_see():
+    images, sparse, (depth, depth_right), K, T = _scene(with_right=True)
+    truth = torch.from_numpy(depth.astype(np.float32))[None, None]
+    agree = left_right_agree(truth, torch.from_numpy(depth_right.astype(np.float32))[None, None], K, T, 0.1)[0, 0]
+    wall_hidden = np.zeros_like(depth, dtype=bool)  # wall pixels left of the box that the box hides from the right camera
+    d_fg, d_bg = FX * BASELINE / 6.0, FX * BASELINE / 30.0
+    wall_hidden[22:58, int(np.ceil(70 - (d_fg - d_bg))):70] = True
+    assert not agree[torch.from_numpy(wall_hidden)].any() and agree[torch.from_numpy(~wall_hidden)].float().mean() > 0.9
+    fill = scaffold_fill(sparse[0], "ipbasic")[0, 0].numpy()
+    (checked, shares), _ = stereo_pair_targets(images, sparse, K, T, StereoSettings(window=9, lr_tolerance=0.1))
+    (unchecked, plain), _ = stereo_pair_targets(images, sparse, K, T, StereoSettings(window=9, lr_tolerance=0))
+    checked, unchecked = checked[0, 0].numpy(), unchecked[0, 0].numpy()
+    assert shares["lr_rejected"] > 0 and plain["lr_rejected"] == 0
+    moved = lambda target: (target > 0) & (np.abs(target - fill) > 0.1 * fill)  # noqa: E731
+    bad = lambda target: np.abs(target - depth) > 0.1 * depth  # noqa: E731
+    assert (moved(checked) & bad(checked)).sum() < 0.5 * (moved(unchecked) & bad(unchecked)).sum()
+    assert (moved(checked) & ~bad(checked)).sum() > 0.8 * (moved(unchecked) & ~bad(unchecked)).sum()
+
+
 def test_no_target_where_the_warp_leaves_the_other_image():
     left, right, sparse, depth, K, T = _scene()
     target, shares = stereo_targets(left, right, sparse, K, T)
@@ -93,7 +119,8 @@ def test_no_target_where_the_warp_leaves_the_other_image():
 
 
 def test_settings_are_checked():
-    for bad in ({"window": 4}, {"window": 0}, {"spread": 0.9}, {"margin": 1.0}, {"margin": -0.1}):
+    for bad in ({"window": 4}, {"window": 0}, {"spread": 0.9}, {"margin": 1.0}, {"margin": -0.1},
+                {"lr_tolerance": -0.1}, {"lr_tolerance": 1.0}):
         with pytest.raises(ValueError):
             StereoSettings(**bad)
 
