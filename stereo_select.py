@@ -8,7 +8,9 @@ those candidates. A single frame cannot tell which; the other camera of the same
 known pose (the calibration's baseline, 0.54 m on KITTI: no PnP, no moving-object or static-pair
 problem of a temporal pair). The photometric error (SSIM + L1, ``criteria.photometric_error``) is
 averaged over a ``window`` x ``window`` patch before the candidates are compared: one pixel's error is
-too noisy to decide by (tested on the synthetic world, ``scripts/stereo_targets.py``).
+too noisy to decide by (on the real KITTI frame with GT, deciding per pixel made the depth 7-24 % worse
+in RMSE than IP-Basic, a 9 x 9 patch 25-32 % better; on the synthetic world the picks do not help at
+all: README, "Self-made targets from a stereo recording").
 
 Conventions: tensors ``N x C x H x W``; depth in metres, 0 = none; images 0..255; ``K`` the 3 x 3
 pixel-centre intrinsics shared by both rectified cameras; ``T_cur_to_other`` the 4 x 4 rigid transform
@@ -24,8 +26,10 @@ import torch
 import torch.nn.functional as F
 
 from criteria import photometric_error, remove_sparse_outliers
-from inverse_warp import inverse_warp
+from inverse_warp import backproject, inverse_warp, project, transform_points
 from scaffold import local_candidates, scaffold_fill
+
+MOVED_FRACTION = 0.1  # a target "moves the fill" when it is more than this fraction away from it
 
 
 def stereo_pose(P_cur: np.ndarray, P_other: np.ndarray) -> np.ndarray:
@@ -120,8 +124,8 @@ def _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold)
 
 
 def _moved(target, fill):
-    """Pixels whose target moves the fill by more than 10 %."""
-    return (target > 0) & ((target - fill).abs() > 0.1 * fill)
+    """Pixels whose target moves the fill by more than ``MOVED_FRACTION``."""
+    return (target > 0) & ((target - fill).abs() > MOVED_FRACTION * fill)
 
 
 def _shares(target, fill, sparse) -> dict[str, float]:
@@ -140,7 +144,6 @@ def left_right_agree(depth: torch.Tensor, depth_other: torch.Tensor, K: torch.Te
     """``N x 1 x H x W`` bool: the pixels of ``depth`` (metres, 0 = none) whose point lands, at the nearest
     pixel of the other camera, on a ``depth_other`` within ``tolerance`` (relative) of its own depth there.
     ``K`` ``N x 3 x 3`` or 3 x 3, ``T_cur_to_other`` ``N x 4 x 4`` or 4 x 4."""
-    from inverse_warp import backproject, project, transform_points
     n_batch, _, height, width = depth.shape
     K = torch.as_tensor(K, dtype=depth.dtype).expand(n_batch, 3, 3)
     T_cur_to_other = torch.as_tensor(T_cur_to_other, dtype=depth.dtype).expand(n_batch, 4, 4)

@@ -61,6 +61,25 @@ def assign_splits(frames: list[dict], n_val: int) -> None:
             frame["split"] = "val" if i >= len(group) - n_val else "train"
 
 
+def check_sizes(frames: list[dict]) -> None:
+    """Every frame's two images and two LiDAR PNGs have one size (read from the PNG headers, before any
+    work): ValueError naming the file otherwise."""
+    from PIL import Image
+    for frame in frames:
+        files = [frame["image"][cam] for cam in CAMERAS] + [frame["lidar"][cam] for cam in CAMERAS]
+        sizes = []
+        for path in files:
+            try:
+                with Image.open(path) as png:
+                    sizes.append(png.size)
+            except OSError as exc:
+                raise ValueError(f"{path}: not a readable PNG ({exc})") from None
+        for path, size in zip(files[1:], sizes[1:]):
+            if size != sizes[0]:
+                raise ValueError(f"{path} is {size[1]}x{size[0]} but {files[0]} is {sizes[0][1]}x{sizes[0][0]} "
+                                 "(HxW): the two cameras' images and LiDAR maps of a frame must match")
+
+
 def link(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     if dst.is_symlink() or dst.exists():
@@ -78,11 +97,6 @@ def frame_targets(frame: dict, settings) -> dict[str, tuple[np.ndarray, dict]]:
     P = {cam: read_projection(frame["calib"], cam) for cam in CAMERAS}
     images = {cam: read_rgb(frame["image"][cam]) for cam in CAMERAS}
     sparse = {cam: read_depth_png(frame["lidar"][cam]) for cam in CAMERAS}
-    for cam in CAMERAS:
-        if sparse[cam].shape != images[cam].shape[:2] or images[cam].shape != images[CAMERAS[0]].shape:
-            raise ValueError(f"{frame['lidar'][cam]}: {sparse[cam].shape[0]}x{sparse[cam].shape[1]} but the images of "
-                             f"frame {frame['frame']} are " + " and ".join(
-                                 f"{images[c].shape[0]}x{images[c].shape[1]}" for c in CAMERAS) + " (HxW)")
     image = lambda rgb: torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32))[None]  # noqa: E731
     depth = lambda d: torch.from_numpy(d.astype(np.float32))[None, None]  # noqa: E731
     views = stereo_pair_targets(tuple(image(images[c]) for c in CAMERAS), tuple(depth(sparse[c]) for c in CAMERAS),
@@ -126,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"calibration {missing[0]} not found (the rectified P_rect_02 / P_rect_03)")
         if args.out.exists() and any(args.out.iterdir()):
             raise FileExistsError(f"--out {args.out} is not empty; choose a new folder")
+        check_sizes(frames)
         assign_splits(frames, args.val_frames)
         from tqdm import tqdm
 

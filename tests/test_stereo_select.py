@@ -165,13 +165,20 @@ def test_script_refuses_bad_input_in_one_line(stereo_set, tmp_path, capsys):
     busy.mkdir()
     (busy / "keep.txt").write_text("x")
     cases.append((["--data-folder", str(stereo_set), "--out", str(busy)], "is not empty"))
+    shrunk = tmp_path / "shrunk"  # one LiDAR map of another size: refused before anything is written
+    import shutil
+    shutil.copytree(stereo_set, shrunk, symlinks=True)
+    scan = sorted(shrunk.glob("data_depth_velodyne/*/*/proj_depth/velodyne_raw/image_03/*.png"))[-1]
+    from dataloaders.depth_io import read_depth_png, write_depth_png
+    write_depth_png(scan, read_depth_png(scan)[:-2])
+    cases.append((["--data-folder", str(shrunk), "--out", str(tmp_path / "never")], "must match"))
     for argv, message in cases:
         if "--out" not in argv:
             argv = [*argv, "--out", str(tmp_path / "out")]
         assert script.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, err
-    assert (busy / "keep.txt").read_text() == "x"
+    assert (busy / "keep.txt").read_text() == "x" and not (tmp_path / "never").exists()
 
 
 def test_score_targets_pairs_views_with_the_gt(stereo_set, tmp_path, capsys):
