@@ -1,6 +1,6 @@
-"""Depth targets from a rectified stereo pair (or two nearby frames of a drive) and the LiDAR: at each pixel,
-the candidate depth of the select head (``scaffold.local_candidates``: the fill, the farthest and nearest
-LiDAR depths of 5 / 9 / 15 px windows) under which the other camera's image warps best onto this one.
+"""Depth targets from a rectified stereo pair and the LiDAR: at each pixel, the candidate depth of the select
+head (``scaffold.local_candidates``: the fill, the farthest and nearest LiDAR depths of 5 / 9 / 15 px
+windows) under which the other camera's image warps best onto this one.
 
 Why: on real frames about 90 % of IP-Basic's squared error sits at object boundaries, where the fill
 spreads the nearer surface between the scan lines, and the right depth there is almost always one of
@@ -153,33 +153,6 @@ def left_right_agree(depth: torch.Tensor, depth_other: torch.Tensor, K: torch.Te
     index = (v.clamp(0, height - 1) * width + u.clamp(0, width - 1)).reshape(n_batch, 1, -1)
     seen = depth_other.reshape(n_batch, 1, -1).gather(2, index).reshape(depth.shape)
     return inside & (seen > 0) & ((seen - z).abs() <= tolerance * z)
-
-
-@torch.no_grad()
-def two_view_targets(rgb: torch.Tensor, nears: list[tuple[torch.Tensor, torch.Tensor]], sparse: torch.Tensor,
-                     K: torch.Tensor, settings: StereoSettings = StereoSettings(), scaffold: str = "ipbasic"
-                     ) -> tuple[torch.Tensor, dict[str, float]]:
-    """``stereo_targets`` of one camera checked by two other views with known poses (e.g. frames t - k and
-    t + k of a drive, PnP poses), kept where both views' targets agree within ``settings.lr_tolerance``
-    (relative; the temporal counterpart of the left-right check: a pixel one view cannot see, or an object
-    that moved, gives two different picks).
-
-    Args:
-        rgb: ``N x 3 x H x W`` the current image; sparse: ``N x 1 x H x W`` its LiDAR depth (metres).
-        nears: two (``N x 3 x H x W`` image, ``N x 4 x 4`` ``T_cur->near``) pairs.
-    Returns:
-        (target, shares) as ``stereo_targets``, plus "lr_rejected": picks the two views disagreed on.
-    """
-    if len(nears) != 2:
-        raise ValueError(f"two_view_targets needs two other views, got {len(nears)}")
-    (first, fill, picked), (second, _, _) = [_view_targets(rgb, near, sparse, K, T, settings, scaffold)
-                                             for near, T in nears]
-    tolerance = max(settings.lr_tolerance, 1e-6)
-    agree = (first > 0) & (second > 0) & ((first - second).abs() <= tolerance * first)
-    rejected = picked & (_moved(first, fill) | _moved(second, fill)) & ~agree
-    target = torch.where(rejected | (second <= 0), torch.zeros_like(first), first)
-    shares = _shares(target, fill, sparse)
-    return target, {**shares, "lr_rejected": float(rejected.sum()) / float(target.numel())}
 
 
 @torch.no_grad()

@@ -3,7 +3,6 @@ candidate depth the other camera confirms (``stereo_select.py``).
 
     python scripts/stereo_targets.py --data-folder DATA --out data/stereo_targets
     python scripts/stereo_targets.py --data-folder DATA --out OUT --val-frames 1 --window 9 --margin 0.1
-    python scripts/stereo_targets.py --data-folder MONO --out OUT --temporal 2    # one camera: frames t-2, t+2
 
 DATA is the official layout with both cameras: ``data_depth_velodyne/<split>/<drive>/proj_depth/
 velodyne_raw/image_0{2,3}/<frame>.png`` (for raw scans: ``scripts/velodyne_to_depth.py --camera image_03``
@@ -16,12 +15,6 @@ Writes the official layout, so the usual loader and ``-m dense`` train on it:
     OUT/kitti_raw/<date>/<drive>/image_0X/data/<frame>.png and the date's calib_*.txt          (links)
     OUT/stereo_targets.json                                                                   settings, shares
 The last ``--val-frames`` frames of each drive form the val split (both cameras of a frame in the same split).
-
-Without a second camera (``--temporal K``), the images t - K and t + K of the same drive and camera (not
-frames of the other split) take its place, with the PnP pose of each pair (``dataloaders.pose_estimator``, as the photometric loss
-uses): a pick must be the same under both (``stereo_select.two_view_targets``); frames without both
-neighbours, or whose PnP fails, are left out. Moving objects and little parallax (a slow drive, the
-pixels near the focus of expansion) make the two picks disagree, so they lose their targets there.
 """
 from __future__ import annotations
 
@@ -57,52 +50,23 @@ def find_stereo_frames(data: Path, raw: Path) -> list[dict]:
     return frames
 
 
-def find_temporal_frames(data: Path, raw: Path) -> list[dict]:
-    """Every (drive, camera, frame) with a LiDAR PNG and an image, as ``find_stereo_frames`` with one camera
-    (``camera``: its name; ``lidar`` / ``image`` hold only it)."""
-    frames = []
-    for scan in sorted(data.glob("data_depth_velodyne/*/*/proj_depth/velodyne_raw/image_0[23]/*.png")):
-        drive_dir, cam = scan.parents[3], scan.parent.name
-        drive, date = drive_dir.name, drive_dir.name[:10]
-        image = raw / date / drive / cam / "data" / scan.name
-        if image.is_file():
-            frames.append({"date": date, "drive": drive, "frame": scan.stem, "camera": cam, "lidar": {cam: scan},
-                           "image": {cam: image}, "calib": raw / date / "calib_cam_to_cam.txt"})
-    return frames
-
-
-def attach_neighbours(frames: list[dict], offset: int) -> list[dict]:
-    """The frames whose images t - ``offset`` and t + ``offset`` exist in the raw tree and are no frame of the
-    other split (a validation frame's image never checks a training target, nor the reverse): with their
-    paths as ``near_images``; the others are dropped."""
-    split_of = {(f["drive"], f["camera"], int(f["frame"])): f["split"] for f in frames}
-    kept = []
-    for f in frames:
-        number, width = int(f["frame"]), len(f["frame"])
-        nears = [f["image"][f["camera"]].with_name(f"{number + step:0{width}d}.png") for step in (-offset, offset)]
-        other_split = any(split_of.get((f["drive"], f["camera"], number + step), f["split"]) != f["split"]
-                          for step in (-offset, offset))
-        if all(path.is_file() for path in nears) and not other_split:
-            kept.append({**f, "near_images": nears})
-    return kept
-
-
 def assign_splits(frames: list[dict], n_val: int) -> None:
     """Set each frame's ``split``: the last ``n_val`` frames of each drive "val", the others "train"."""
-    by_drive: dict[str, set[str]] = {}
+    by_drive: dict[str, list[dict]] = {}
     for frame in frames:
-        by_drive.setdefault(frame["drive"], set()).add(frame["frame"])
-    val = {(drive, name) for drive, names in by_drive.items() for name in sorted(names)[len(names) - n_val:]}
-    for frame in frames:  # every camera of a frame in the same split
-        frame["split"] = "val" if n_val and (frame["drive"], frame["frame"]) in val else "train"
+        by_drive.setdefault(frame["drive"], []).append(frame)
+    for group in by_drive.values():
+        group.sort(key=lambda f: f["frame"])
+        for i, frame in enumerate(group):
+            frame["split"] = "val" if i >= len(group) - n_val else "train"
 
 
 def check_sizes(frames: list[dict]) -> None:
-    """Every frame's images (both cameras', or the nearby frames') and LiDAR PNGs have one size (read from the
-    PNG headers, before any work): ValueError naming the file otherwise."""
+    """Every frame's two images and two LiDAR PNGs have one size (read from the PNG headers, before any
+    work): ValueError naming the file otherwise."""
     from PIL import Image
     for frame in frames:
-        files = [*frame["image"].values(), *frame.get("near_images", []), *frame["lidar"].values()]
+        files = [frame["image"][cam] for cam in CAMERAS] + [frame["lidar"][cam] for cam in CAMERAS]
         sizes = []
         for path in files:
             try:
@@ -113,7 +77,7 @@ def check_sizes(frames: list[dict]) -> None:
         for path, size in zip(files[1:], sizes[1:]):
             if size != sizes[0]:
                 raise ValueError(f"{path} is {size[1]}x{size[0]} but {files[0]} is {sizes[0][1]}x{sizes[0][0]} "
-                                 "(HxW): the images and LiDAR maps of a frame must match")
+                                 "(HxW): the two cameras' images and LiDAR maps of a frame must match")
 
 
 def link(src: Path, dst: Path) -> None:
@@ -141,31 +105,6 @@ def frame_targets(frame: dict, settings) -> dict[str, tuple[np.ndarray, dict]]:
     return {cam: (target[0, 0].numpy(), shares) for cam, (target, shares) in zip(CAMERAS, views)}
 
 
-def temporal_targets(frame: dict, settings, pose_estimator) -> dict[str, tuple[np.ndarray, dict]] | None:
-    """{camera: (H x W target metres, shares)} of one frame checked by its two nearby frames (PnP poses);
-    None when PnP fails for either (the frame is left out: without the check its fill would be the target
-    at the very pixels where it is wrong)."""
-    import torch
-
-    from dataloaders.calibration import read_intrinsics
-    from dataloaders.depth_io import read_depth_png, read_rgb
-    from stereo_select import two_view_targets
-    cam = frame["camera"]
-    rgb, sparse = read_rgb(frame["image"][cam]), read_depth_png(frame["lidar"][cam])
-    K = read_intrinsics(frame["calib"], cam)
-    image = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1), dtype=np.float32))[None]  # noqa: E731
-    nears = []
-    for path in frame["near_images"]:
-        near = read_rgb(path)
-        result = pose_estimator.estimate(rgb, sparse, near, K)
-        if not result.success:
-            return None
-        nears.append((image(near), torch.from_numpy(np.asarray(result.T, dtype=np.float32))))
-    target, shares = two_view_targets(image(rgb), nears, torch.from_numpy(sparse.astype(np.float32))[None, None],
-                                      torch.from_numpy(K.astype(np.float32)), settings)
-    return {cam: (target[0, 0].numpy(), shares)}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data-folder", type=Path, required=True,
@@ -180,56 +119,36 @@ def main(argv: list[str] | None = None) -> int:
                         help="the pick's patch error must be below (1 - margin) x the fill's")
     parser.add_argument("--lr-tolerance", type=float, default=0.1,
                         help="left-right check: a pick must meet the other camera's target within this relative "
-                             "tolerance (0 = no check; with --temporal the two nearby frames' picks must agree)")
-    parser.add_argument("--temporal", type=int, default=0, metavar="K",
-                        help="no second camera: check each frame by frames t-K and t+K of its drive and camera "
-                             "(PnP poses; 0 = the stereo pair, default)")
+                             "tolerance (0 = no check)")
     args = parser.parse_args(argv)
     from stereo_select import StereoSettings
     try:
         settings = StereoSettings(window=args.window, spread=args.spread, margin=args.margin,
                                   lr_tolerance=args.lr_tolerance)
-        if args.val_frames < 0 or args.temporal < 0:
-            raise ValueError(f"--val-frames and --temporal must be >= 0, got {args.val_frames} and {args.temporal}")
+        if args.val_frames < 0:
+            raise ValueError(f"--val-frames must be >= 0, got {args.val_frames}")
         raw = args.raw_folder or args.data_folder / "kitti_raw"
         if not args.data_folder.is_dir():
             raise FileNotFoundError(f"--data-folder {args.data_folder}: no such folder")
-        frames = (find_temporal_frames if args.temporal else find_stereo_frames)(args.data_folder, raw)
+        frames = find_stereo_frames(args.data_folder, raw)
         if not frames:
-            wanted = ("a camera's" if args.temporal else "both cameras'")
-            raise FileNotFoundError(f"--data-folder {args.data_folder}: no frame with {wanted} "
-                                    "data_depth_velodyne/*/<drive>/proj_depth/velodyne_raw/image_0X/*.png and "
-                                    f"images under {raw}/<date>/<drive>/image_0X/data")
+            raise FileNotFoundError(f"--data-folder {args.data_folder}: no frame with both cameras' "
+                                    "data_depth_velodyne/*/<drive>/proj_depth/velodyne_raw/image_0{2,3}/*.png and "
+                                    f"images under {raw}/<date>/<drive>/image_0{{2,3}}/data")
         missing = sorted({str(f["calib"]) for f in frames if not f["calib"].is_file()})
         if missing:
             raise FileNotFoundError(f"calibration {missing[0]} not found (the rectified P_rect_02 / P_rect_03)")
         if args.out.exists() and any(args.out.iterdir()):
             raise FileExistsError(f"--out {args.out} is not empty; choose a new folder")
-        assign_splits(frames, args.val_frames)
-        if args.temporal:
-            n_found = len(frames)
-            frames = attach_neighbours(frames, args.temporal)
-            if not frames:
-                raise FileNotFoundError(f"--temporal {args.temporal}: none of the {n_found} frames has the images "
-                                        f"t-{args.temporal} and t+{args.temporal} (outside the other split)")
         check_sizes(frames)
+        assign_splits(frames, args.val_frames)
         from tqdm import tqdm
 
         from dataloaders.depth_io import write_depth_png
-        if args.temporal:
-            from dataloaders.pose_estimator import PoseEstimator
-            estimator = PoseEstimator()
-            make = lambda frame: temporal_targets(frame, settings, estimator)  # noqa: E731
-        else:
-            make = lambda frame: frame_targets(frame, settings)  # noqa: E731
-        records, skipped = [], []
+        records = []
         for frame in tqdm(frames, desc="stereo targets"):
             base = f"{frame['split']}/{frame['drive']}/proj_depth"
-            views = make(frame)
-            if views is None:
-                skipped.append(f"{frame['drive']}/{frame.get('camera', 'both')}/{frame['frame']}")
-                continue
-            for cam, (target, shares) in views.items():
+            for cam, (target, shares) in frame_targets(frame, settings).items():
                 write_depth_png(args.out / "data_depth_annotated" / base / "groundtruth" / cam / f"{frame['frame']}.png",
                                 target, durable=False)
                 link(frame["lidar"][cam], args.out / "data_depth_velodyne" / base / "velodyne_raw" / cam /
@@ -243,20 +162,15 @@ def main(argv: list[str] | None = None) -> int:
                 if (raw / date / name).is_file():
                     link(raw / date / name, args.out / "kitti_raw" / date / name)
         os.sync()
-        if not records:
-            raise ValueError(f"PnP failed for every frame ({len(skipped)}): no targets written to {args.out}")
     except (OSError, ValueError, KeyError) as exc:
         print(f"stereo_targets.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
     mean = {k: float(np.mean([r[k] for r in records])) for k in COUNT_KEYS}
     summary = {"data_folder": str(args.data_folder), "window": args.window, "spread": args.spread,
-               "margin": args.margin, "lr_tolerance": args.lr_tolerance, "temporal": args.temporal,
-               "n_frames": len(frames) - len(skipped), "n_val_frames_per_drive": args.val_frames,
-               "skipped_pnp_failed": skipped, "mean_shares": mean, "views": records}
+               "margin": args.margin, "lr_tolerance": args.lr_tolerance, "n_frames": len(frames), "n_val_frames_per_drive": args.val_frames,
+               "mean_shares": mean, "views": records}
     (args.out / "stereo_targets.json").write_text(json.dumps(summary, indent=1))
-    kind = f"frames checked by t-{args.temporal} and t+{args.temporal}" if args.temporal else "stereo frames"
-    dropped = f" ({len(skipped)} left out: PnP failed)" if skipped else ""
-    print(f"{len(records)} views of {len(frames) - len(skipped)} {kind}{dropped} -> {args.out}: targets on "
+    print(f"{len(records)} views of {len(frames)} stereo frames -> {args.out}: targets on "
           f"{100 * (1 - mean['none']):.1f} % of the pixels (LiDAR {100 * mean['lidar']:.1f} %, stereo pick "
           f"{100 * mean['picked']:.1f} %, the fill {100 * mean['kept_fill']:.1f} %; {100 * mean['changed']:.2f} % "
           f"move the fill by > 10 %, {100 * mean['lr_rejected']:.2f} % failed the left-right check)")

@@ -12,8 +12,7 @@ import torch
 
 from criteria import remove_sparse_outliers
 from scaffold import scaffold_fill
-from stereo_select import (StereoSettings, left_right_agree, stereo_pair_targets, stereo_pose, stereo_targets,
-                           two_view_targets)
+from stereo_select import StereoSettings, left_right_agree, stereo_pair_targets, stereo_pose, stereo_targets
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -43,39 +42,28 @@ def _texture(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
     return 127.5 + 10.0 * value
 
 
-Z_WALL, Z_BOX, BOX_ROWS, BOX_COLS = 30.0, 6.0, (22, 58), (70, 130)  # the box's pixels in the left image
-
-
-def _render(offset_m: float, height: int = 80, width: int = 200) -> tuple[np.ndarray, np.ndarray]:
-    """(grey image, depth) H x W of the wall-and-box scene seen by a camera ``offset_m`` to the right of
-    the left one (rectified: a point's column moves by ``-FX * offset / z``)."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    shift_wall, shift_box = FX * offset_m / Z_WALL, FX * offset_m / Z_BOX
-    in_box = (v >= BOX_ROWS[0]) & (v < BOX_ROWS[1]) & (u + shift_box >= BOX_COLS[0]) & (u + shift_box < BOX_COLS[1])
-    return (np.where(in_box, _texture(u + shift_box, v, 1), _texture(u + shift_wall, v, 2)),
-            np.where(in_box, Z_BOX, Z_WALL))
-
-
-def _pose_to(offset_m: float) -> torch.Tensor:
-    """``T_left->camera`` of a camera ``offset_m`` to the right of the left one."""
-    T = torch.eye(4)
-    T[0, 3] = -offset_m
-    return T
-
-
 def _scene(height: int = 80, width: int = 200, with_right: bool = False):
     """A rectified pair of a textured wall at 30 m behind a box at 6 m, and the left camera's LiDAR on
     every 5th row. Returns (left, right N x 3 x H x W, sparse N x 1 x H x W, true depth H x W, K, T);
     ``with_right``: ((left, right), (sparse left, sparse right), (depth left, depth right), K, T)."""
-    left, depth = _render(0.0, height, width)
-    right, depth_right = _render(BASELINE, height, width)
+    z_bg, z_fg = 30.0, 6.0
+    box_rows, box_cols = (22, 58), (70, 130)  # in the left image
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    in_box_left = (v >= box_rows[0]) & (v < box_rows[1]) & (u >= box_cols[0]) & (u < box_cols[1])
+    depth = np.where(in_box_left, z_fg, z_bg)
+    left = np.where(in_box_left, _texture(u, v, 1), _texture(u, v, 2))
+    d_bg, d_fg = FX * BASELINE / z_bg, FX * BASELINE / z_fg  # disparities: right-image u = left u - d
+    in_box_right = (v >= box_rows[0]) & (v < box_rows[1]) & (u + d_fg >= box_cols[0]) & (u + d_fg < box_cols[1])
+    right = np.where(in_box_right, _texture(u + d_fg, v, 1), _texture(u + d_bg, v, 2))
     sparse = np.zeros_like(depth)
     sparse[2::5, ::2] = depth[2::5, ::2]
     image = lambda grey: torch.from_numpy(np.repeat(grey[None, None], 3, axis=1).astype(np.float32))  # noqa: E731
     K = torch.tensor([[FX, 0, CX], [0, FX, CY], [0, 0, 1]], dtype=torch.float32)
-    T = _pose_to(BASELINE)
+    T = torch.eye(4)
+    T[0, 3] = -BASELINE
     if not with_right:
         return image(left), image(right), torch.from_numpy(sparse.astype(np.float32))[None, None], depth, K, T
+    depth_right = np.where(in_box_right, z_fg, z_bg)
     sparse_right = np.zeros_like(depth)
     sparse_right[2::5, ::2] = depth_right[2::5, ::2]
     as_depth = lambda d: torch.from_numpy(d.astype(np.float32))[None, None]  # noqa: E731
@@ -108,7 +96,7 @@ def test_left_right_check_drops_the_picks_the_other_camera_cannot_see():
     truth = torch.from_numpy(depth.astype(np.float32))[None, None]
     agree = left_right_agree(truth, torch.from_numpy(depth_right.astype(np.float32))[None, None], K, T, 0.1)[0, 0]
     wall_hidden = np.zeros_like(depth, dtype=bool)  # wall pixels left of the box that the box hides from the right camera
-    d_fg, d_bg = FX * BASELINE / Z_BOX, FX * BASELINE / Z_WALL
+    d_fg, d_bg = FX * BASELINE / 6.0, FX * BASELINE / 30.0
     wall_hidden[22:58, int(np.ceil(70 - (d_fg - d_bg))):70] = True
     assert not agree[torch.from_numpy(wall_hidden)].any() and agree[torch.from_numpy(~wall_hidden)].float().mean() > 0.9
     fill = scaffold_fill(sparse[0], "ipbasic")[0, 0].numpy()
@@ -120,25 +108,6 @@ def test_left_right_check_drops_the_picks_the_other_camera_cannot_see():
     bad = lambda target: np.abs(target - depth) > 0.1 * depth  # noqa: E731
     assert (moved(checked) & bad(checked)).sum() < 0.5 * (moved(unchecked) & bad(unchecked)).sum()
     assert (moved(checked) & ~bad(checked)).sum() > 0.8 * (moved(unchecked) & ~bad(unchecked)).sum()
-
-
-def test_two_views_on_either_side_keep_only_the_picks_they_agree_on():
-    """The temporal form: two other views (here cameras 0.54 m right and left of this one) instead of a
-    pair; each hides another strip beside the box, and a pick either view cannot confirm is dropped."""
-    left, right, sparse, depth, K, _ = _scene()
-    other_left = torch.from_numpy(np.repeat(_render(-BASELINE)[0][None, None], 3, axis=1).astype(np.float32))
-    fill = scaffold_fill(sparse, "ipbasic")[0, 0].numpy()
-    target, shares = two_view_targets(left, [(right, _pose_to(BASELINE)), (other_left, _pose_to(-BASELINE))],
-                                      sparse, K, StereoSettings(window=9))
-    single, _ = stereo_targets(left, right, sparse, K, _pose_to(BASELINE), StereoSettings(window=9))
-    target, single = target[0, 0].numpy(), single[0, 0].numpy()
-    moved = lambda t: (t > 0) & (np.abs(t - fill) > 0.1 * fill)  # noqa: E731
-    bad = lambda t: np.abs(t - depth) > 0.1 * depth  # noqa: E731
-    assert shares["lr_rejected"] > 0 and moved(target).sum() > 50
-    assert (moved(target) & bad(target)).sum() < 0.5 * (moved(single) & bad(single)).sum()
-    assert np.mean(~bad(target)[moved(target)]) > 0.8
-    with pytest.raises(ValueError, match="two other views"):
-        two_view_targets(left, [(right, _pose_to(BASELINE))], sparse, K)
 
 
 def test_no_target_where_the_warp_leaves_the_other_image():
@@ -162,8 +131,8 @@ def test_settings_are_checked():
 def stereo_set(tmp_path_factory) -> Path:
     from synthetic import SyntheticConfig, ensure_synthetic_dataset
     return ensure_synthetic_dataset(tmp_path_factory.mktemp("stereo_cache"),
-                                    SyntheticConfig(n_drives=2, n_frames=12, seed=1, stereo=True))  # 100 x 324: PnP
-    # needs the features of the default size (the temporal mode)
+                                    SyntheticConfig(n_drives=2, n_frames=12, height=40, width=128, seed=1,
+                                                    stereo=True))
 
 
 def test_script_writes_the_official_layout_and_main_trains_on_it(stereo_set, tmp_path):
@@ -181,32 +150,17 @@ def test_script_writes_the_official_layout_and_main_trains_on_it(stereo_set, tmp
     assert all((read_depth_png(p) > 0).mean() > 0.3 for p in targets)
     import main
     rc = main.main(["--data-folder", str(out), "--val", "full", "-m", "dense", "-i", "rgbd", "-l", "18",
-                    "--width", "8", "--scaffold", "ipbasic", "--epochs", "1", "-b", "2", "--crop", "64", "128",
+                    "--width", "8", "--scaffold", "ipbasic", "--epochs", "1", "-b", "2", "--crop", "32", "96",
                     "--result-dir", str(tmp_path / "runs"), "--run-name", "st", "-w", "0", "--cpu",
                     "--no-progress", "--no-tensorboard", "--vis-samples", "0"])
     assert rc == 0 and (tmp_path / "runs" / "st" / "last.pth").is_file()
-
-
-def test_script_temporal_mode_checks_a_frame_by_its_neighbours(stereo_set, tmp_path, capsys):
-    """The set has LiDAR PNGs for frames 5 and 6 of each drive and camera, images for frames 0..11."""
-    out = tmp_path / "temporal"
-    assert script.main(["--data-folder", str(stereo_set), "--out", str(out), "--temporal", "1",
-                        "--val-frames", "0"]) == 0
-    summary = json.loads((out / "stereo_targets.json").read_text())
-    assert summary["temporal"] == 1 and len(summary["views"]) == 2 * 2 * 2  # drives x frames x cameras
-    assert "frames checked by t-1 and t+1" in capsys.readouterr().out
-    assert len(list(out.glob("data_depth_annotated/train/*/proj_depth/groundtruth/image_0[23]/*.png"))) == 8
-    # frame 6 as val: it may not check frame 5's target (train) nor be checked by it, so none qualifies
-    assert script.main(["--data-folder", str(stereo_set), "--out", str(tmp_path / "t2"), "--temporal", "1",
-                        "--val-frames", "1"]) == 2
-    assert "outside the other split" in capsys.readouterr().err
 
 
 def test_script_refuses_bad_input_in_one_line(stereo_set, tmp_path, capsys):
     cases = [(["--data-folder", str(tmp_path / "absent")], "no such folder"),
              (["--data-folder", str(tmp_path)], "no frame with both cameras"),
              (["--data-folder", str(stereo_set), "--window", "4"], "window must be an odd number"),
-             (["--data-folder", str(stereo_set), "--val-frames", "-1"], "--val-frames and --temporal must be >= 0")]
+             (["--data-folder", str(stereo_set), "--val-frames", "-1"], "--val-frames must be >= 0")]
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "keep.txt").write_text("x")
