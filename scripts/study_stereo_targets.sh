@@ -9,7 +9,7 @@
 # 2. The targets of the 7 stereo frames of packnet_kitti_tiny (drive 0023, no GT; frame 6 is val), and the
 #    recommended checkpoint fine-tuned on them with -c berhu and -c l1 (--init-from, 30 epochs of 3 steps,
 #    best epoch by the val frame's targets), both scored on kitti_dc_gt beside IP-Basic.
-# About 20 min on the 2-core AMD EPYC.
+# 29 min on the 2-core AMD EPYC beside the test suite (2026-12-17).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REAL=${1:-../shared/realdata}
