@@ -423,11 +423,14 @@ def result_argv(argv: list[str]) -> list[str]:
                 for flag in action.option_strings}
     kept, i = [], 0
     while i < len(argv):
-        flag, inline_value = argv[i].split("=", 1)[0], "=" in argv[i]
-        if argv[i].startswith("-") and flag in n_values:
+        arg = argv[i]
+        flag, inline_value = arg.split("=", 1)[0], "=" in arg
+        if not arg.startswith("--") and arg[:2] in n_values and len(arg) > 2:  # "-w0": a short flag with its value
+            flag, inline_value = arg[:2], True
+        if arg.startswith("-") and flag in n_values:
             i += 1 + (0 if inline_value else n_values[flag])
             continue
-        kept.append(argv[i])
+        kept.append(arg)
         i += 1
     return kept
 

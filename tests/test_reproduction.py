@@ -386,5 +386,6 @@ def test_result_argv_drops_only_the_options_of_speed_and_logging():
     argv = ["--data-folder", "D", "--threads", "1", "-w", "0", "--seed", "3", "--no-progress", "--pose-cache=P",
             "--projection-cache", "C", "-p", "5", "--lr", "2e-4", "--persistent-workers", "--amp", "bf16"]
     assert options.result_argv(argv) == ["--data-folder", "D", "--seed", "3", "--lr", "2e-4", "--amp", "bf16"]
+    assert options.result_argv(["-w0", "-p5", "-b", "4", "-m", "dense"]) == ["-b", "4", "-m", "dense"]
     assert xu.same_run(argv, [*options.result_argv(argv), "--threads", "2"])
     assert not xu.same_run(argv, [*argv, "--epochs", "3"]) and not xu.same_run(None, argv)
