@@ -418,21 +418,28 @@ SPEED_ONLY = ("threads", "workers", "persistent_workers", "pin_memory", "pose_ca
 def result_argv(argv: list[str]) -> list[str]:
     """``argv`` without its ``SPEED_ONLY`` options (and their values): two command lines that agree on it
     train the same run, so a finished one can be reused (``--threads 1`` beside another job)."""
+    return split_speed_options(argv)[0]
+
+
+def split_speed_options(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(``argv`` without its ``SPEED_ONLY`` options, those options with their values), each in order."""
     parser = build_parser()
     n_values = {flag: (0 if action.nargs == 0 else 1) for action in parser._actions if action.dest in SPEED_ONLY
                 for flag in action.option_strings}
-    kept, i = [], 0
+    kept, speed, i = [], [], 0
     while i < len(argv):
         arg = argv[i]
         flag, inline_value = arg.split("=", 1)[0], "=" in arg
         if not arg.startswith("--") and arg[:2] in n_values and len(arg) > 2:  # "-w0": a short flag with its value
             flag, inline_value = arg[:2], True
         if arg.startswith("-") and flag in n_values:
-            i += 1 + (0 if inline_value else n_values[flag])
+            n_taken = 1 + (0 if inline_value else n_values[flag])
+            speed += argv[i:i + n_taken]
+            i += n_taken
             continue
         kept.append(arg)
         i += 1
-    return kept
+    return kept, speed
 
 
 # Options a resumed run takes from the command line, never from the checkpoint.

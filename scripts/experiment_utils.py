@@ -287,7 +287,8 @@ class Runner:
         legacy = trained_with is None and not argv_path.exists()  # a run folder of an older version: resume it
         if last.is_file() and (same_run(trained_with, train_argv) or legacy) and not result_path.is_file():
             self.log(f"[resume] {name}")
-            rc = main.main(["--resume", str(last), "--no-progress"])
+            import options  # today's --threads, -w, --pose-cache ... (a resumed run would take the checkpoint's)
+            rc = main.main(["--resume", str(last), "--no-progress", *options.split_speed_options(train_argv)[1]])
         else:
             if run_dir.exists():  # killed before its first checkpoint, or trained otherwise: start over
                 shutil.rmtree(run_dir)

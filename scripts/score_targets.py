@@ -58,11 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gt", type=Path, required=True, help="official layout holding the ground truth")
     parser.add_argument("--out", type=Path, default=None, help="also write the scores as JSON")
     args = parser.parse_args(argv)
-    from dataloaders.depth_io import read_depth_png
+    from dataloaders.depth_io import atomic_write_bytes, read_depth_png
+    from helper import check_output_file
     try:
         for name, folder in (("--targets", args.targets), ("--gt", args.gt)):
             if not folder.is_dir():
                 raise FileNotFoundError(f"{name} {folder}: no such folder")
+        if args.out is not None:
+            check_output_file(args.out, "--out")
         gts = {view_key(p): p for p in args.gt.glob(PATTERN)}
         pairs = [(key, p, gts[key]) for p in sorted(args.targets.glob(PATTERN)) if (key := view_key(p)) in gts]
         if not pairs:
@@ -73,12 +76,12 @@ def main(argv: list[str] | None = None) -> int:
             scan = target_path.parents[6] / "data_depth_velodyne" / target_path.parents[4].name / key[0] / \
                 "proj_depth" / "velodyne_raw" / key[1] / target_path.name
             rows["/".join(key)] = score_view(read_depth_png(target_path), read_depth_png(scan), read_depth_png(gt_path))
+        mean = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in next(iter(rows.values()))}
         if args.out is not None:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-    except (OSError, ValueError) as exc:
+            atomic_write_bytes(args.out, json.dumps({"views": rows, "mean": mean}, indent=1).encode())
+    except (OSError, ValueError) as exc:  # helper.WriteError is an OSError
         print(f"score_targets.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    mean = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in next(iter(rows.values()))}
     for name, row in [*rows.items(), ("mean", mean)]:
         print(f"{name}: targets cover {100 * row['target_coverage_of_gt']:.0f} % of the GT pixels; there "
               f"{row['targets_rmse']:.0f} / {row['targets_mae']:.0f} mm (IP-Basic {row['ip_basic_at_targets_rmse']:.0f} / "
@@ -86,8 +89,6 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['targets_completed_mae']:.0f} mm vs IP-Basic {row['ip_basic_rmse']:.0f} / {row['ip_basic_mae']:.0f} "
               f"({100 * (row['targets_completed_rmse'] / row['ip_basic_rmse'] - 1):+.1f} % / "
               f"{100 * (row['targets_completed_mae'] / row['ip_basic_mae'] - 1):+.1f} %)")
-    if args.out is not None:
-        args.out.write_text(json.dumps({"views": rows, "mean": mean}, indent=1))
     return 0
 
 

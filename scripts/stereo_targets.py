@@ -61,6 +61,20 @@ def assign_splits(frames: list[dict], n_val: int) -> None:
             frame["split"] = "val" if i >= len(group) - n_val else "train"
 
 
+def check_calibrations(paths: list[Path]) -> None:
+    """Each date's calib_cam_to_cam.txt holds a rectified pair P_rect_02 / P_rect_03 (before any work):
+    ValueError / FileNotFoundError naming the file otherwise."""
+    from dataloaders.calibration import read_projection
+    from stereo_select import stereo_pose
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"calibration {path} not found (the rectified P_rect_02 / P_rect_03)")
+        try:
+            stereo_pose(*(read_projection(path, cam) for cam in CAMERAS))
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"{path}: {one_line(exc)}") from None
+
+
 def check_sizes(frames: list[dict]) -> None:
     """Every frame's two images and two LiDAR PNGs have one size (read from the PNG headers, before any
     work): ValueError naming the file otherwise."""
@@ -135,16 +149,14 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"--data-folder {args.data_folder}: no frame with both cameras' "
                                     "data_depth_velodyne/*/<drive>/proj_depth/velodyne_raw/image_0{2,3}/*.png and "
                                     f"images under {raw}/<date>/<drive>/image_0{{2,3}}/data")
-        missing = sorted({str(f["calib"]) for f in frames if not f["calib"].is_file()})
-        if missing:
-            raise FileNotFoundError(f"calibration {missing[0]} not found (the rectified P_rect_02 / P_rect_03)")
+        check_calibrations(sorted({f["calib"] for f in frames}))
         if args.out.exists() and any(args.out.iterdir()):
             raise FileExistsError(f"--out {args.out} is not empty; choose a new folder")
         check_sizes(frames)
         assign_splits(frames, args.val_frames)
         from tqdm import tqdm
 
-        from dataloaders.depth_io import write_depth_png
+        from dataloaders.depth_io import atomic_write_bytes, write_depth_png
         records = []
         for frame in tqdm(frames, desc="stereo targets"):
             base = f"{frame['split']}/{frame['drive']}/proj_depth"
@@ -161,15 +173,15 @@ def main(argv: list[str] | None = None) -> int:
             for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
                 if (raw / date / name).is_file():
                     link(raw / date / name, args.out / "kitti_raw" / date / name)
-        os.sync()
+        mean = {k: float(np.mean([r[k] for r in records])) for k in COUNT_KEYS}
+        summary = {"data_folder": str(args.data_folder), "window": args.window, "spread": args.spread,
+                   "margin": args.margin, "lr_tolerance": args.lr_tolerance, "n_frames": len(frames),
+                   "n_val_frames_per_drive": args.val_frames, "mean_shares": mean, "views": records}
+        os.sync()  # the targets before the summary, the study's "done" marker
+        atomic_write_bytes(args.out / "stereo_targets.json", json.dumps(summary, indent=1).encode())
     except (OSError, ValueError, KeyError) as exc:
         print(f"stereo_targets.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    mean = {k: float(np.mean([r[k] for r in records])) for k in COUNT_KEYS}
-    summary = {"data_folder": str(args.data_folder), "window": args.window, "spread": args.spread,
-               "margin": args.margin, "lr_tolerance": args.lr_tolerance, "n_frames": len(frames), "n_val_frames_per_drive": args.val_frames,
-               "mean_shares": mean, "views": records}
-    (args.out / "stereo_targets.json").write_text(json.dumps(summary, indent=1))
     print(f"{len(records)} views of {len(frames)} stereo frames -> {args.out}: targets on "
           f"{100 * (1 - mean['none']):.1f} % of the pixels (LiDAR {100 * mean['lidar']:.1f} %, stereo pick "
           f"{100 * mean['picked']:.1f} %, the fill {100 * mean['kept_fill']:.1f} %; {100 * mean['changed']:.2f} % "

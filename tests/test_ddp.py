@@ -159,6 +159,21 @@ def test_the_process_group_waits_dist_timeout_minutes(monkeypatch):
     monkeypatch.setattr(dist, "init_process_group", lambda **kwargs: seen.update(kwargs))
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("RANK", "1")
-    helper.init_distributed(force_cpu=True, timeout_min=options.parse_args(["--dist-timeout", "90"]).dist_timeout)
+    helper.init_distributed(force_cpu=True, timeout_min=90)
     assert seen["timeout"].total_seconds() == 90 * 60 and seen["backend"] == "gloo" and seen["rank"] == 1
     assert options.parse_args([]).dist_timeout == 60
+
+
+def test_training_hands_dist_timeout_to_the_process_group(tiny_root, tmp_path, monkeypatch):
+    import trainer
+
+    class Started(Exception):
+        pass
+
+    def record(force_cpu, timeout_min):
+        raise Started(timeout_min)
+    monkeypatch.setattr(trainer.helper, "init_distributed", record)
+    argv = tiny_args(tiny_root, tmp_path, "--dist-timeout", "90", "-m", "dense", "-i", "d", "--epochs", "1")
+    with pytest.raises(Started) as started:
+        trainer.run_training(options.parse_args(argv), argv)
+    assert started.value.args == (90.0,)

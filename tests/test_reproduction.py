@@ -389,3 +389,24 @@ def test_result_argv_drops_only_the_options_of_speed_and_logging():
     assert options.result_argv(["-w0", "-p5", "-b", "4", "-m", "dense"]) == ["-b", "4", "-m", "dense"]
     assert xu.same_run(argv, [*options.result_argv(argv), "--threads", "2"])
     assert not xu.same_run(argv, [*argv, "--epochs", "3"]) and not xu.same_run(None, argv)
+
+
+def test_runner_resumes_with_todays_speed_options(tiny_root, tmp_path, monkeypatch):
+    """An interrupted run started with --threads 1 and resumed by a command line with --threads 2 -w 0: the
+    resume takes the new speed options (a resumed run otherwise takes the checkpoint's)."""
+    import main
+    logged, calls = [], []
+    runner = xu.Runner(tmp_path, ["--data-folder", str(tiny_root)], log=logged.append)
+    train = ["-m", "dense", "-i", "d", "-l", "18", "--width", "8", "--epochs", "1", "-b", "2", "--max-train-samples", "2",
+             "--max-val-samples", "2", "--crop", "32", "64", "--no-tensorboard", "--no-progress", "--cpu"]
+    argv = [*runner.data, *train, "--threads", "1", "--val", "select", "--result-dir", str(runner.runs_dir),
+            "--run-name", "tiny"]
+    xu.write_json(runner.runs_dir / ".tiny.train_argv.json", {"train_argv": argv})
+    assert main.main(argv) == 0  # trained, but killed before its evaluation: no result.json
+    original = main.main
+    monkeypatch.setattr(main, "main", lambda a: calls.append(list(a)) or original(a))
+    runner.train_and_evaluate("tiny", [*train, "--threads", "2", "-w", "0"], ["--max-val-samples", "2", "--cpu"],
+                              val="select")
+    assert any(line.startswith("[resume] tiny") for line in logged)
+    assert calls[0][:2] == ["--resume", str(runner.runs_dir / "tiny" / "last.pth")]
+    assert calls[0][-4:] == ["--threads", "2", "-w", "0"]

@@ -172,6 +172,13 @@ def test_script_refuses_bad_input_in_one_line(stereo_set, tmp_path, capsys):
     from dataloaders.depth_io import read_depth_png, write_depth_png
     write_depth_png(scan, read_depth_png(scan)[:-2])
     cases.append((["--data-folder", str(shrunk), "--out", str(tmp_path / "never")], "must match"))
+    skewed = tmp_path / "skewed"  # a later date's calibration is not a rectified pair: refused before any write
+    shutil.copytree(stereo_set, skewed, symlinks=True)
+    calib = sorted(skewed.glob("kitti_raw/*/calib_cam_to_cam.txt"))[-1]
+    lines = [line if not line.startswith("P_rect_03:") else "P_rect_03: 999 " + " ".join(line.split()[2:])
+             for line in calib.read_text().splitlines()]
+    calib.write_text("\n".join(lines) + "\n")
+    cases.append((["--data-folder", str(skewed), "--out", str(tmp_path / "never")], f"{calib}: the two cameras"))
     for argv, message in cases:
         if "--out" not in argv:
             argv = [*argv, "--out", str(tmp_path / "out")]
@@ -197,3 +204,5 @@ def test_score_targets_pairs_views_with_the_gt(stereo_set, tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err
     assert score_targets.main(["--targets", str(out), "--gt", str(tmp_path)]) == 2
     assert "has a GT in" in capsys.readouterr().err
+    assert score_targets.main(["--targets", str(out), "--gt", str(stereo_set), "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
