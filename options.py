@@ -421,6 +421,12 @@ def result_argv(argv: list[str]) -> list[str]:
     return split_speed_options(argv)[0]
 
 
+def same_run(recorded: list[str] | None, argv: list[str]) -> bool:
+    """Whether a recorded main.py command line computes what ``argv`` does (they may differ in the
+    ``SPEED_ONLY`` options): a finished run of it can stand for this one."""
+    return recorded is not None and result_argv(list(recorded)) == result_argv(list(argv))
+
+
 def split_speed_options(argv: list[str]) -> tuple[list[str], list[str]]:
     """(``argv`` without its ``SPEED_ONLY`` options, those options with their values), each in order."""
     parser = build_parser()

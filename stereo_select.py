@@ -88,12 +88,12 @@ def stereo_targets(rgb: torch.Tensor, rgb_other: torch.Tensor, sparse: torch.Ten
         other than the fill), "kept_fill" (the fill: the candidates agree, or the fill matched best),
         "none"; and "changed" (a target more than 10 % away from the fill, LiDAR points aside).
     """
-    target, fill, _ = _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold)
-    return target, _shares(target, fill, sparse)
+    target, fill, _, has_lidar = _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold)
+    return target, _shares(target, fill, has_lidar)
 
 
 def _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold):
-    """(target, fill, picked-pixel mask) of ``stereo_targets``, each ``N x 1 x H x W``."""
+    """(target, fill, picked-pixel mask, LiDAR-target mask) of ``stereo_targets``, each ``N x 1 x H x W``."""
     n_batch = rgb.shape[0]
     K = torch.as_tensor(K, dtype=torch.float32).expand(n_batch, 3, 3)
     T = torch.as_tensor(T_cur_to_other, dtype=torch.float32).expand(n_batch, 4, 4)
@@ -120,7 +120,7 @@ def _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold)
     target = torch.where(has_lidar, lidar, torch.zeros_like(lidar))
     target = torch.where(use_pick, picked, target)
     target = torch.where(keep_fill, fill, target)
-    return target, fill, use_pick
+    return target, fill, use_pick, has_lidar
 
 
 def _moved(target, fill):
@@ -128,10 +128,9 @@ def _moved(target, fill):
     return (target > 0) & ((target - fill).abs() > MOVED_FRACTION * fill)
 
 
-def _shares(target, fill, sparse) -> dict[str, float]:
-    """Shares of the pixels by kind of target (see ``stereo_targets``)."""
+def _shares(target, fill, has_lidar) -> dict[str, float]:
+    """Shares of the pixels by kind of target (see ``stereo_targets``); ``has_lidar``: the LiDAR targets."""
     n_pixels = float(target.numel())
-    has_lidar = remove_sparse_outliers(sparse.float()) > 0
     is_fill = (target == fill) & (target > 0) & ~has_lidar
     return {"lidar": float(has_lidar.sum()) / n_pixels,
             "picked": float(((target > 0) & ~has_lidar & ~is_fill).sum()) / n_pixels,
@@ -178,12 +177,12 @@ def stereo_pair_targets(rgb: tuple[torch.Tensor, torch.Tensor], sparse: tuple[to
     views = [_view_targets(rgb[i], rgb[1 - i], sparse[i], K, poses[i], settings, scaffold) for i in (0, 1)]
     out = []
     for i in (0, 1):
-        target, fill, picked = views[i]
+        target, fill, picked, has_lidar = views[i]
         rejected = torch.zeros_like(picked)
         if settings.lr_tolerance > 0:
             rejected = picked & _moved(target, fill) & ~left_right_agree(target, views[1 - i][0], K, poses[i],
                                                                           settings.lr_tolerance)
             target = torch.where(rejected, torch.zeros_like(target), target)
-        shares = _shares(target, fill, sparse[i])
+        shares = _shares(target, fill, has_lidar)
         out.append((target, {**shares, "lr_rejected": float(rejected.sum()) / float(target.numel())}))
     return out

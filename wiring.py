@@ -176,16 +176,11 @@ def build_dataset(args: Namespace, split: str, modality: str, data_folder: Path,
     try:
         dataset = build_layout_dataset(args.data_layout, data_folder, split, config)
     except (FileNotFoundError, PermissionError) as exc:
-        message = str(exc)
-        for setting, flag in CONFIG_FLAGS.items():  # the loaders name their settings; the user knows the flags
-            message = message.replace(setting, flag)
+        message = _as_flags(str(exc))
         hint = "" if "--drives" in message else LAYOUT_HINTS[args.data_layout]  # a drive list is not a layout
         raise InputError(f"--data-folder {data_folder} (--data-layout {args.data_layout}): {message}{hint}") from None
     except ValueError as exc:  # a file that is there but unreadable (intrinsics, calibration): the readers name it
-        message = one_line(exc)
-        for setting, flag in CONFIG_FLAGS.items():
-            message = message.replace(setting, flag)
-        raise InputError(f"--data-folder {data_folder}: {message}") from None
+        raise InputError(f"--data-folder {data_folder}: {_as_flags(one_line(exc))}") from None
     try:
         dataset.check_sparsify()
     except ValueError as exc:
@@ -241,6 +236,13 @@ LAYOUT_HINTS = {
     "folder": ("; --data-layout folder reads images/, sparse_depth/ and intrinsics.txt; KITTI data: "
                "--data-layout kitti or kitti_raw"),
 }
+
+
+def _as_flags(message: str) -> str:
+    """A loader's message with its settings' names replaced by the command-line flags the user knows."""
+    for setting, flag in CONFIG_FLAGS.items():
+        message = message.replace(setting, flag)
+    return message
 
 
 NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold",

@@ -6,6 +6,7 @@ Every reader raises a ``ValueError`` that names the offending file.
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -102,6 +103,17 @@ def write_intrinsics_txt(path: str | os.PathLike, K: np.ndarray, durable: bool =
     path.parent.mkdir(parents=True, exist_ok=True)
     text = " ".join(f"{v:.6e}" for v in np.asarray(K, dtype=np.float64).reshape(9)) + "\n"
     atomic_write_bytes(path, text.encode(), durable=durable)
+
+
+def place_file(src: Path, dst: Path, link: bool = True) -> None:
+    """Symlink (absolute) or copy ``src`` to ``dst``, replacing what is there; the folder is created."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.is_symlink() or dst.exists():
+        dst.unlink()
+    if link:
+        os.symlink(Path(src).resolve(), dst)
+    else:
+        shutil.copyfile(src, dst)
 
 
 def atomic_write_bytes(path: Path, data: bytes, suffix: str = ".tmp", durable: bool = True) -> None:

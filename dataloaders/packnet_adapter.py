@@ -11,27 +11,15 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from dataloaders.depth_io import read_rgb, write_depth_png
+from dataloaders.depth_io import place_file, read_rgb, write_depth_png
 
 NPZ_KEY = "velodyne_depth"
 CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
-
-
-def _place(src: Path, dst: Path, link: bool) -> None:
-    """Symlink (absolute) or copy ``src`` to ``dst``, replacing what is there."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.is_symlink() or dst.exists():
-        dst.unlink()
-    if link:
-        os.symlink(src.resolve(), dst)
-    else:
-        shutil.copyfile(src, dst)
 
 
 def _read_npz_depth(path: Path) -> np.ndarray:
@@ -64,7 +52,7 @@ def _convert_drive(drive_dir: Path, dst_root: Path, split: str, link: bool) -> i
             out = (dst_root / "data_depth_velodyne" / split / drive / "proj_depth" / "velodyne_raw"
                    / camera / f"{npz.stem}.png")
             write_depth_png(out, depth)
-            _place(rgb_src, dst_root / "kitti_raw" / date / drive / camera / "data" / rgb_src.name, link)
+            place_file(rgb_src, dst_root / "kitti_raw" / date / drive / camera / "data" / rgb_src.name, link)
             n_written += 1
     return n_written
 
@@ -96,7 +84,7 @@ def convert_packnet_tiny(src: str | os.PathLike, dst_root: str | os.PathLike, sp
                                         f"{date_dir}")
             for name in CALIB_FILES:
                 if (date_dir / name).is_file():
-                    _place(date_dir / name, dst_root / "kitti_raw" / date_dir.name / name, link)
+                    place_file(date_dir / name, dst_root / "kitti_raw" / date_dir.name / name, link)
         n_written += n_date
     if n_written == 0:
         raise FileNotFoundError(f"no <date>/<drive>/proj_depth/velodyne/image_0X/*.npz under {src}")

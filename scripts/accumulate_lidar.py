@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -192,13 +191,6 @@ def accumulate_frame(job: dict) -> dict:
             "n_target": int((target > 0).sum())}
 
 
-def link(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.is_symlink() or dst.exists():
-        dst.unlink()
-    os.symlink(src.resolve(), dst)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--drive", type=Path, required=True,
@@ -245,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                      "outlier_threshold": args.outlier_threshold})
     from tqdm import tqdm
 
-    from dataloaders.depth_io import write_depth_png
+    from dataloaders.depth_io import place_file, write_depth_png
     drive, date = args.drive.name, args.drive.parent.name
     stats = []
     spawn = multiprocessing.get_context("spawn")  # fork can deadlock in OpenCV's inherited thread pool
@@ -257,10 +249,10 @@ def main(argv: list[str] | None = None) -> int:
             write_depth_png(args.out / "data_depth_velodyne" / base / "velodyne_raw" / CAMERA / f"{f:010d}.png", depths[f])
             write_depth_png(args.out / "data_depth_annotated" / base / "groundtruth" / CAMERA / f"{f:010d}.png",
                             result.pop("target"))
-            link(images[f], args.out / "kitti_raw" / date / drive / CAMERA / "data" / f"{f:010d}.png")
+            place_file(images[f], args.out / "kitti_raw" / date / drive / CAMERA / "data" / f"{f:010d}.png")
             stats.append({"frame": f, "split": split, **result})
     for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
-        link(calib_dir / name, args.out / "kitti_raw" / date / name)
+        place_file(calib_dir / name, args.out / "kitti_raw" / date / name)
     n_scan = sum(s["n_scan"] for s in stats)
     n_kept = sum(s["n_kept"] for s in stats)
     n_target = sum(s["n_target"] for s in stats)

@@ -33,6 +33,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from options import same_run, split_speed_options  # noqa: E402  (the Runner's reuse rule; no torch import)
+
 # IP-Basic (Ku et al., CRV 2018) on the KITTI depth-completion test server, as published.
 IP_BASIC_PUBLISHED = {"rmse": 1288.46, "mae": 302.60, "irmse": 3.78, "imae": 1.29}
 REGIONS = ("gt", "dense", "top")
@@ -228,13 +230,6 @@ def command_line(argv: Sequence[str]) -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
-def same_run(recorded: Sequence[str] | None, argv: Sequence[str]) -> bool:
-    """Whether a recorded main.py command line computes what ``argv`` does (``options.result_argv``: they
-    may differ in --threads, -w, --pose-cache and other options of speed or logging only)."""
-    import options
-    return recorded is not None and options.result_argv(list(recorded)) == options.result_argv(list(argv))
-
-
 class Runner:
     """Trains / evaluates configurations under ``out_dir/runs/<name>/`` and logs what it does.
 
@@ -242,7 +237,7 @@ class Runner:
     script can be re-started after an interruption and continues where it stopped). A finished run
     whose recorded evaluation options differ from the current ones is evaluated again, not retrained;
     one whose training options differ is trained again, unless they differ only in options of speed or
-    logging (``same_run``: --threads, -w, --pose-cache ...).
+    logging (``options.same_run``: --threads, -w, --pose-cache ...).
     """
 
     def __init__(self, out_dir: Path, data: Sequence[str], log: Callable[[str], None] = print):
@@ -287,8 +282,8 @@ class Runner:
         legacy = trained_with is None and not argv_path.exists()  # a run folder of an older version: resume it
         if last.is_file() and (same_run(trained_with, train_argv) or legacy) and not result_path.is_file():
             self.log(f"[resume] {name}")
-            import options  # today's --threads, -w, --pose-cache ... (a resumed run would take the checkpoint's)
-            rc = main.main(["--resume", str(last), "--no-progress", *options.split_speed_options(train_argv)[1]])
+            # today's --threads, -w, --pose-cache ... (a resumed run would take the checkpoint's)
+            rc = main.main(["--resume", str(last), "--no-progress", *split_speed_options(train_argv)[1]])
         else:
             if run_dir.exists():  # killed before its first checkpoint, or trained otherwise: start over
                 shutil.rmtree(run_dir)

@@ -156,7 +156,7 @@ def run_variant(dataset: str, variant: str, data_folder: Path, args: argparse.Na
     argv = train_argv(data_folder, result_dir, variant, args)
     if result_path.is_file():
         done = json.loads(result_path.read_text())
-        if done.get("argv") is not None and options.result_argv(done["argv"]) == options.result_argv(argv):
+        if options.same_run(done.get("argv"), argv):
             print(f"[{dataset}/{variant}] done before: {result_path}", flush=True)
             return done
         print(f"[{dataset}/{variant}] {result_path} was trained with other options (give another --out to keep "

@@ -61,18 +61,21 @@ def assign_splits(frames: list[dict], n_val: int) -> None:
             frame["split"] = "val" if i >= len(group) - n_val else "train"
 
 
-def check_calibrations(paths: list[Path]) -> None:
-    """Each date's calib_cam_to_cam.txt holds a rectified pair P_rect_02 / P_rect_03 (before any work):
-    ValueError / FileNotFoundError naming the file otherwise."""
+def read_stereo_calibrations(paths: list[Path]) -> dict[Path, tuple[np.ndarray, np.ndarray]]:
+    """{calib_cam_to_cam.txt: (3 x 3 K, 4 x 4 ``T_image_02->image_03``)} of each date, read before any work:
+    ValueError / FileNotFoundError naming the file when it is not a rectified pair P_rect_02 / P_rect_03."""
     from dataloaders.calibration import read_projection
     from stereo_select import stereo_pose
+    pairs = {}
     for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"calibration {path} not found (the rectified P_rect_02 / P_rect_03)")
         try:
-            stereo_pose(*(read_projection(path, cam) for cam in CAMERAS))
+            P = [read_projection(path, cam) for cam in CAMERAS]
+            pairs[path] = (P[0][:, :3], stereo_pose(*P))
         except (KeyError, ValueError) as exc:
             raise ValueError(f"{path}: {one_line(exc)}") from None
+    return pairs
 
 
 def check_sizes(frames: list[dict]) -> None:
@@ -94,28 +97,19 @@ def check_sizes(frames: list[dict]) -> None:
                                  "(HxW): the two cameras' images and LiDAR maps of a frame must match")
 
 
-def link(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.is_symlink() or dst.exists():
-        dst.unlink()
-    os.symlink(src.resolve(), dst)
-
-
-def frame_targets(frame: dict, settings) -> dict[str, tuple[np.ndarray, dict]]:
-    """{camera: (H x W target metres, shares)} of one stereo frame, each camera checked by the other."""
+def frame_targets(frame: dict, K: np.ndarray, T: np.ndarray, settings) -> dict[str, tuple[np.ndarray, dict]]:
+    """{camera: (H x W target metres, shares)} of one stereo frame, each camera checked by the other
+    (``K``, ``T``: its date's ``read_stereo_calibrations``)."""
     import torch
 
-    from dataloaders.calibration import read_projection
     from dataloaders.depth_io import read_depth_png, read_rgb
-    from stereo_select import stereo_pair_targets, stereo_pose
-    P = {cam: read_projection(frame["calib"], cam) for cam in CAMERAS}
+    from stereo_select import stereo_pair_targets
     images = {cam: read_rgb(frame["image"][cam]) for cam in CAMERAS}
     sparse = {cam: read_depth_png(frame["lidar"][cam]) for cam in CAMERAS}
     image = lambda rgb: torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32))[None]  # noqa: E731
     depth = lambda d: torch.from_numpy(d.astype(np.float32))[None, None]  # noqa: E731
     views = stereo_pair_targets(tuple(image(images[c]) for c in CAMERAS), tuple(depth(sparse[c]) for c in CAMERAS),
-                                torch.from_numpy(P[CAMERAS[0]][:, :3].astype(np.float32)),
-                                torch.from_numpy(stereo_pose(P[CAMERAS[0]], P[CAMERAS[1]]).astype(np.float32)), settings)
+                                torch.from_numpy(K.astype(np.float32)), torch.from_numpy(T.astype(np.float32)), settings)
     return {cam: (target[0, 0].numpy(), shares) for cam, (target, shares) in zip(CAMERAS, views)}
 
 
@@ -149,30 +143,30 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"--data-folder {args.data_folder}: no frame with both cameras' "
                                     "data_depth_velodyne/*/<drive>/proj_depth/velodyne_raw/image_0{2,3}/*.png and "
                                     f"images under {raw}/<date>/<drive>/image_0{{2,3}}/data")
-        check_calibrations(sorted({f["calib"] for f in frames}))
+        calibrations = read_stereo_calibrations(sorted({f["calib"] for f in frames}))
         if args.out.exists() and any(args.out.iterdir()):
             raise FileExistsError(f"--out {args.out} is not empty; choose a new folder")
         check_sizes(frames)
         assign_splits(frames, args.val_frames)
         from tqdm import tqdm
 
-        from dataloaders.depth_io import atomic_write_bytes, write_depth_png
+        from dataloaders.depth_io import atomic_write_bytes, place_file, write_depth_png
         records = []
         for frame in tqdm(frames, desc="stereo targets"):
             base = f"{frame['split']}/{frame['drive']}/proj_depth"
-            for cam, (target, shares) in frame_targets(frame, settings).items():
+            for cam, (target, shares) in frame_targets(frame, *calibrations[frame["calib"]], settings).items():
                 write_depth_png(args.out / "data_depth_annotated" / base / "groundtruth" / cam / f"{frame['frame']}.png",
                                 target, durable=False)
-                link(frame["lidar"][cam], args.out / "data_depth_velodyne" / base / "velodyne_raw" / cam /
+                place_file(frame["lidar"][cam], args.out / "data_depth_velodyne" / base / "velodyne_raw" / cam /
                      f"{frame['frame']}.png")
-                link(frame["image"][cam], args.out / "kitti_raw" / frame["date"] / frame["drive"] / cam / "data" /
+                place_file(frame["image"][cam], args.out / "kitti_raw" / frame["date"] / frame["drive"] / cam / "data" /
                      f"{frame['frame']}.png")
                 records.append({"drive": frame["drive"], "frame": frame["frame"], "camera": cam,
                                 "split": frame["split"], **{k: round(v, 5) for k, v in shares.items()}})
         for date in sorted({f["date"] for f in frames}):
             for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
                 if (raw / date / name).is_file():
-                    link(raw / date / name, args.out / "kitti_raw" / date / name)
+                    place_file(raw / date / name, args.out / "kitti_raw" / date / name)
         mean = {k: float(np.mean([r[k] for r in records])) for k in COUNT_KEYS}
         summary = {"data_folder": str(args.data_folder), "window": args.window, "spread": args.spread,
                    "margin": args.margin, "lr_tolerance": args.lr_tolerance, "n_frames": len(frames),
