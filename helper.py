@@ -119,6 +119,28 @@ def one_line(exc: BaseException) -> str:
     return lines[0]
 
 
+def main_command(*args: str | os.PathLike) -> str:
+    """``main.py ARGS`` as the user can paste it: the interpreter that runs this process (a virtualenv's, not
+    a bare ``python``) and main.py, each relative to the working directory where they lie below it."""
+    import shlex
+    import sys
+
+    def shown(path: str | os.PathLike) -> str:
+        path = os.path.abspath(path)
+        relative = os.path.relpath(path)
+        return relative if not relative.startswith("..") else path
+
+    main_py = Path(__file__).resolve().parent / "main.py"
+    words = [shown(sys.executable) if sys.executable else "python", shown(main_py), *map(str, args)]
+    return shlex.join(words)
+
+
+def one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """``warnings.formatwarning`` without the source line of the call (the default prints it after the
+    message): ``file:line: Category: message``."""
+    return f"{filename}:{lineno}: {category.__name__}: {message}\n"
+
+
 def check_output_file(path: str | os.PathLike, option: str) -> None:
     """A file that will be written after long work: ``WriteError`` naming ``option`` now if ``path`` is a
     folder or its folder cannot be written (it is created if needed)."""

@@ -11,16 +11,18 @@ The jobs live in ``trainer.py`` (training, resuming), ``evaluate.py`` (--evaluat
 from __future__ import annotations
 
 import sys
+import warnings
 
 import torch
 
 import options
-from helper import WriteError
+from helper import WriteError, one_line_warning
 from wiring import InputError
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse the options, run the job they ask for; returns the exit code (2: bad input)."""
+    warnings.formatwarning = one_line_warning  # the entry point's choice: a warning is one line
     args = options.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

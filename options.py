@@ -10,9 +10,11 @@ import argparse
 import math
 import os
 import re
+import sys
 import warnings
 from pathlib import Path
 
+from config_file import ConfigError, expand_config, file_sha256
 from scaffold import SCAFFOLD_HEADS, SCAFFOLDS
 
 TRAIN_MODES = ("dense", "sparse", "photo", "sparse+photo", "dense+photo")
@@ -97,6 +99,10 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def _add_path_options(group) -> None:
+    group.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
+                       help="a recipe (configs/*.toml): TOML keys are long option names and set their "
+                            "defaults; options on the command line win; args.json records the file and "
+                            "its SHA-256")
     group.add_argument("--data-folder", type=Path, default=None,
                        help="dataset root (KITTI layout, docs/conventions.md); default: the embedded "
                             "synthetic KITTI set, generated once into --cache-dir")
@@ -352,8 +358,9 @@ def _add_eval_options(group) -> None:
     group.add_argument("--save-pred", type=Path, default=None, metavar="DIR",
                        help="with --evaluate: write predictions as uint16 PNGs (metres x 256), named like "
                             "the input image files (KITTI's convention; --val full: DRIVE/CAMERA/FRAME.png)")
-    group.add_argument("--final-eval", action="store_true",
-                       help="after training: evaluate best.pth with --baselines (metrics JSON/markdown in the run folder)")
+    group.add_argument("--final-eval", nargs="?", const="last", default=None, choices=("last", "best"),
+                       help="after training: evaluate last.pth (or best.pth: chosen on the very frames it is then "
+                            "scored on) with --baselines (metrics JSON/markdown in the run folder)")
     group.add_argument("--baselines", action="store_true",
                        help="with --evaluate: also evaluate the classical fills of the LiDAR (nearest "
                             "neighbour and IP-Basic)")
@@ -366,7 +373,7 @@ def _add_eval_options(group) -> None:
     group.add_argument("--predict", type=Path, nargs="?", const=SHIPPED_CHECKPOINT, default=None, metavar="CKPT",
                        help="complete your own data (--rgb, --sparse, --intrinsics, --out) and exit; without "
                             "CKPT the shipped checkpoints/synthetic_kitti_scale_d_select.pth (LiDAR only, the "
-                            "project's best on real KITTI frames)")
+                            "project's best on real KITTI frames), or no network with --method nearest|ip_basic")
     group.add_argument("--rgb", type=Path, default=None, help="with --predict: image file or folder")
     group.add_argument("--sparse", type=Path, default=None,
                        help="with --predict: sparse depth PNG (uint16, metres x 256) or folder")
@@ -381,12 +388,21 @@ def _add_eval_options(group) -> None:
     group.add_argument("--color-bar", action="store_true",
                        help="with --predict: add a colour bar labelled in metres below each <stem>_depth_color.png "
                             "(the per-epoch comparison images always have one)")
+    # "network" or one of evaluate.BASELINES (duplicated so that --help needs no torch import)
+    group.add_argument("--method", default="network", choices=("network", "nearest", "ip_basic"),
+                       help="with --predict: what completes --sparse: the checkpoint's network, or a classical fill "
+                            "of the LiDAR alone (nearest neighbour, IP-Basic: the fills of --baselines), which takes "
+                            "no CKPT and uses --rgb, if given, for the colours only")
+    group.add_argument("--zero-above-lidar", action="store_true",
+                       help="with --predict: depth 0 (KITTI's 'no depth') in <stem>_depth.png, and no .ply points, "
+                            "in the rows above the topmost LiDAR row (extrapolated: 0 in <stem>_valid.png)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Parse ``argv`` (default sys.argv[1:]) and resolve dependent defaults; exits on bad options."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_with_config(argv, parser))
+    args.config_sha256 = file_sha256(args.config) if args.config is not None else None
     try:
         finalize_args(args)
     except ValueError as exc:
@@ -401,12 +417,24 @@ def option_groups() -> dict[str, set[str]]:
             if group.title not in ("positional arguments", "options", "optional arguments")}
 
 
+def _with_config(argv: list[str] | None, parser: argparse.ArgumentParser) -> list[str]:
+    """``argv`` (default sys.argv[1:]) with the options of its ``--config`` recipe in front of it (so that
+    the command line wins); a bad recipe exits through ``parser.error`` naming the file."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return expand_config(argv, build_parser())
+    except ConfigError as exc:
+        parser.error(str(exc))
+
+
 def explicit_options(argv: list[str] | None = None) -> set[str]:
-    """Names (dests) of the options given explicitly on the command line ``argv``."""
+    """Names (dests) of the options given explicitly on the command line ``argv`` or in its ``--config``
+    recipe (both are the user's choice, so both win over a resumed or evaluated checkpoint's options)."""
     parser = build_parser()
     for action in parser._actions:  # argparse has no public API for "was this option given"
         action.default = argparse.SUPPRESS
-    return set(vars(parser.parse_args(argv)))
+    explicit = set(vars(parser.parse_args(_with_config(argv, parser))))
+    return explicit | {"config_sha256"} if "config" in explicit else explicit
 
 
 # Options that change how fast or how verbosely a run goes, not what it computes (the poses of a pose cache
@@ -604,6 +632,13 @@ def _check_actions(args: argparse.Namespace) -> None:
                 raise ValueError(f"--{name} is only used with --predict")
         if args.color_bar:
             raise ValueError("--color-bar is only used with --predict")
+        if args.zero_above_lidar:
+            raise ValueError("--zero-above-lidar is only used with --predict")
+        if args.method != "network":
+            raise ValueError(f"--method {args.method} is only used with --predict")
+    elif args.method != "network" and args.predict is not SHIPPED_CHECKPOINT:  # the const of a bare --predict
+        raise ValueError(f"--method {args.method} fills the LiDAR without a network: give --predict without "
+                         f"CKPT (got {args.predict}), or omit --method to run that checkpoint")
     if args.split is not None and args.input not in ("rgbd", "gd"):
         raise ValueError(f"--split sets the depth/image branches of conv1: needs --input rgbd or gd, "
                          f"not {args.input}")

@@ -1,8 +1,10 @@
 """Prediction on one's own files (``--predict``): pairing images with sparse depth by file name, the
-intrinsics, and the writers (uint16 depth PNG, colour PNG, coloured PLY point cloud).
+intrinsics, the network of a checkpoint or a classical fill (``--method``), and the writers (uint16 depth
+PNG, colour PNG, the mask of the rows the LiDAR covers, coloured PLY point cloud).
 """
 from __future__ import annotations
 
+import hashlib
 import sys
 from argparse import Namespace
 from pathlib import Path
@@ -40,15 +42,18 @@ def _kitti_partner_stem(stem: str) -> str:
     return stem.replace("_velodyne_raw_", "_image_")
 
 
-def pair_predict_inputs(args: Namespace, modality: str) -> list[tuple[str, Path | None, Path | None]]:
-    """(stem, rgb file or None, sparse file or None) per sample, paired by file stem."""
+def pair_predict_inputs(args: Namespace, modality: str, who: str | None = None
+                        ) -> list[tuple[str, Path | None, Path | None]]:
+    """(stem, rgb file or None, sparse file or None) per sample, paired by file stem. ``who``: what reads the
+    inputs, for the message of a missing one (default: the checkpoint's network, which takes ``modality``)."""
     rgbs = list_files(args.rgb, IMAGE_SUFFIXES, "--rgb")
     sparses = {_kitti_partner_stem(stem): path for stem, path in list_files(args.sparse, (".png",), "--sparse").items()}
     needs_image, needs_depth = modality != "d", modality.endswith("d")
+    who = who or f"the checkpoint's network takes input {modality!r}"
     if needs_image and not rgbs:
-        raise InputError(f"the checkpoint's network takes input {modality!r}: give --rgb")
+        raise InputError(f"{who}: give --rgb")
     if needs_depth and not sparses:
-        raise InputError(f"the checkpoint's network takes input {modality!r}: give --sparse (uint16 PNG)")
+        raise InputError(f"{who}: give --sparse (uint16 PNG)")
     if len(rgbs) == 1 and len(sparses) == 1:  # two single files pair whatever their names
         return [(next(iter(rgbs)), next(iter(rgbs.values())), next(iter(sparses.values())))]
     stems = sorted(rgbs) if rgbs else sorted(sparses)
@@ -104,13 +109,71 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str, image: Pa
 # What --predict reads besides the network options (checked against the checkpoint's network instead);
 # every other option given with it (a dataset's, a training's, a loss's, an evaluation's) is refused.
 PREDICT_USES = {"predict", "rgb", "sparse", "intrinsics", "camera", "out", "ply", "ply_max_depth", "color_bar",
-                "keep_lidar", "vis_max_depth", "colormap", "cpu", "threads", "amp", "channels_last", "no_progress"}
+                "keep_lidar", "vis_max_depth", "colormap", "cpu", "threads", "amp", "channels_last", "no_progress",
+                "method", "zero_above_lidar"}
+# What only a network uses besides the network options: refused with --method nearest / ip_basic.
+NETWORK_SPEED = {"amp", "channels_last"}
 
 
-def ignored_by_predict(explicit: set[str]) -> list[str]:
-    """The options of ``explicit`` that --predict would not use, sorted."""
+def ignored_by_predict(explicit: set[str], method: str = "network") -> list[str]:
+    """The options of ``explicit`` that --predict (with ``method``) would not use, sorted."""
     network = options.option_groups()["model / ablation"] | {"input"}
+    if method != "network":  # a classical fill: no network to set up or speed up
+        return sorted(explicit - (PREDICT_USES - NETWORK_SPEED))
     return sorted(explicit - PREDICT_USES - network)
+
+
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def describe_checkpoint(path: Path, state: dict, config: dict) -> str:
+    """One line: the checkpoint file, the first 12 hex digits of its SHA-256, its network (and the epoch
+    its saved metrics come from, when it has them), e.g. ``checkpoint: best.pth (sha256 1a2b3c4d5e6f),
+    ResNet-18, input d, width 16, scaffold ipbasic/select, epoch 4``."""
+    network = f"ResNet-{config['layers']}, input {config['modality']}, width {config['width']}"
+    scaffold = config.get("scaffold", "none")
+    network += ", no scaffold" if scaffold == "none" else f", scaffold {scaffold}/{config.get('scaffold_head')}"
+    metrics = state.get("metrics")
+    if isinstance(metrics, dict) and isinstance(metrics.get("epoch"), int):
+        network += f", epoch {metrics['epoch']}"
+    return f"checkpoint: {path} (sha256 {file_sha256(path)[:12]}), {network}"
+
+
+# --method nearest / ip_basic: evaluate.baseline_fill (the --baselines fills) and what it runs
+CLASSICAL_METHODS = {"nearest": "nearest-neighbour fill of the LiDAR",
+                     "ip_basic": "IP-Basic (fast: 5 x 5 diamond dilation, extension to the top, Gaussian blur)"}
+
+
+def classical_fill(sparse: np.ndarray, method: str, keep_lidar: bool = False) -> np.ndarray:
+    """sparse: H x W metres (0 = no point) -> H x W metres, the fill ``method`` ("nearest" / "ip_basic")
+    exactly as --evaluate --baselines scores it (``evaluate.baseline_fill``); ``keep_lidar``: the LiDAR's depth
+    at its pixels (``scaffold.keep_lidar_depths``, as --baselines --keep-lidar's "ip_basic_kept")."""
+    from evaluate import baseline_fill
+    from scaffold import keep_lidar_depths
+    d = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None]
+    fill = baseline_fill({"d": d}, method)
+    if keep_lidar:
+        fill = keep_lidar_depths(fill, d)
+    return fill.numpy()[0, 0]
+
+
+def lidar_rows(sparse: np.ndarray) -> np.ndarray:
+    """The validity mask of ``<stem>_valid.png``: H x W bool, True on every pixel whose row is at or below
+    the topmost image row holding at least one LiDAR point (depth > 0) of ``sparse`` (H x W metres), False
+    on the rows above it (there the depth is extrapolated upwards: no measurement lies above those rows;
+    ~20 % of a KITTI frame). Whole rows only: it says nothing about holes between the LiDAR's rows or the
+    columns beside it. All False for a frame without any point."""
+    has_point = (np.asarray(sparse) > 0).any(axis=1)
+    valid = np.zeros(sparse.shape, bool)
+    if has_point.any():
+        valid[int(np.argmax(has_point)):] = True
+    return valid
 
 
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,
@@ -162,8 +225,9 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
         Ks[stem] = None if args.intrinsics is None else read_predict_intrinsics(
             args.intrinsics, stem, args.camera, rgb_path or sparse_path, (rgb if rgb is not None else sparse).shape[:2])
         if sparse is not None and not (sparse > 0).any():
-            print(f"warning: {sparse_path} holds no LiDAR point: the depth there is the network's guess without "
-                  "any measurement", file=sys.stderr, flush=True)
+            guess = ("the depth there is the network's guess without any measurement" if args.method == "network"
+                     else f"--method {args.method} leaves its depth 0 (nothing to fill from)")
+            print(f"warning: {sparse_path} holds no LiDAR point: {guess}", file=sys.stderr, flush=True)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -172,26 +236,50 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
 
 
 def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
-    """Dense depth PNG, colourised PNG (with --color-bar: a labelled colour bar below it) and, with
-    --intrinsics, a coloured PLY point cloud per input. ``argv``: the command line, to refuse the options
-    that --predict would ignore (a network option that disagrees with the checkpoint, training and data options)."""
+    """Per input ``<stem>``, in --out: the dense depth ``<stem>_depth.png`` (uint16, metres x 256), its colours
+    ``<stem>_depth_color.png`` (with --color-bar: a labelled colour bar below it), with --sparse the mask
+    ``<stem>_valid.png`` (``lidar_rows``: 255 on the rows at or below the topmost LiDAR row, 0 above it; with
+    --zero-above-lidar the depth there is 0 and has no points) and, with --intrinsics, a coloured PLY point
+    cloud ``<stem>.ply``. The depth is the checkpoint's network (--method network) or a classical fill of
+    --sparse (--method nearest / ip_basic: no checkpoint; --rgb only colours the point cloud). ``argv``: the
+    command line, to refuse the options that --predict would ignore (a network option that disagrees with the
+    checkpoint, training and data options; with a classical fill, every network option)."""
     from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
-    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     explicit = options.explicit_options(argv)
-    ignored = ignored_by_predict(explicit)
+    ignored = ignored_by_predict(explicit, args.method)
     if ignored:
         names = ", ".join("--" + name.replace("_", "-") for name in ignored)
+        if args.method != "network":
+            raise InputError(f"{names}: not used by --predict --method {args.method} (a classical fill of the "
+                             "LiDAR, no network): omit it")
         raise InputError(f"{names}: not used by --predict (it reads --rgb / --sparse files, not a dataset, and "
                          "trains or scores nothing): omit it")
-    net, _ = load_model(args.predict, device)
-    check_network_options(args, explicit, net.to_config(), "--predict", args.predict)
-    check_keep_lidar(args, net.modality)
-    amp_dtype, _ = amp_settings(args.amp, device)
-    if args.channels_last:
-        net = net.to(memory_format=torch.channels_last)
+    if args.method == "network":
+        device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+        net, state = load_model(args.predict, device)
+        check_network_options(args, explicit, net.to_config(), "--predict", args.predict)
+        check_keep_lidar(args, net.modality)
+        amp_dtype, _ = amp_settings(args.amp, device)
+        if args.channels_last:
+            net = net.to(memory_format=torch.channels_last)
+        pairs = pair_predict_inputs(args, net.modality)
+        uses_depth = net.modality.endswith("d")
+        described = describe_checkpoint(Path(args.predict), state, net.to_config())
+
+        def complete(rgb, sparse):
+            return predict_sample(net, rgb, sparse if uses_depth else None, device, args.keep_lidar, amp_dtype,
+                                  args.channels_last)
+    else:
+        pairs = pair_predict_inputs(args, "d", f"--method {args.method} fills the LiDAR")
+        described = f"method: {args.method}, {CLASSICAL_METHODS[args.method]} (no network, no checkpoint)"
+
+        def complete(rgb, sparse):
+            return classical_fill(sparse, args.method, args.keep_lidar)
+    if args.zero_above_lidar and any(sparse_path is None for _, _, sparse_path in pairs):
+        raise InputError("--zero-above-lidar zeroes the rows above the topmost LiDAR row: give --sparse")
     out = Path(args.out)
-    pairs = pair_predict_inputs(args, net.modality)
     Ks = check_predict_inputs(args, pairs, out)  # every input before the first output
+    print(described, flush=True)
     if args.intrinsics is None:
         print("no --intrinsics: writing the depth PNGs only, no .ply point clouds (for those give a 9-number K "
               "file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
@@ -199,22 +287,28 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
         rgb = read_rgb(rgb_path) if rgb_path is not None else None
         sparse = read_depth_png(sparse_path) if sparse_path is not None else None
         K = Ks[stem]
-        depth = predict_sample(net, rgb, sparse if net.modality.endswith("d") else None, device, args.keep_lidar,
-                               amp_dtype, args.channels_last)
+        depth = complete(rgb, sparse)
+        written = [str(out / f"{stem}_depth.png"), f"{stem}_depth_color.png"]
+        valid = lidar_rows(sparse) if sparse is not None else None
+        if valid is not None and args.zero_above_lidar:
+            depth = np.where(valid, depth, 0.0).astype(np.float32)
         write_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = visualize.colorize_depth(depth, max_depth, args.colormap)
         visualize.save_image(out / f"{stem}_depth_color.png",
                              visualize.with_color_bar(colour, max_depth, args.colormap) if args.color_bar else colour)
         scale = f"colour 0-{max_depth:.3g} m, near = {args.colormap}'s hot end"
-        if K is None:
-            print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale})")
-            continue
-        points, used = visualize.backproject(depth, K, args.ply_max_depth)
-        point_colours = (rgb if rgb is not None else colour)[used]
-        visualize.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
-        print(f"{stem}: {out / (stem + '_depth.png')}, {stem}_depth_color.png ({scale}), {stem}.ply "
-              f"({len(points)} points)")
+        written[-1] += f" ({scale})"
+        if valid is not None:
+            visualize.save_mask(out / f"{stem}_valid.png", valid)
+            above = 100.0 * (1.0 - valid.mean())
+            written.append(f"{stem}_valid.png ({above:.1f} % above the LiDAR{', depth 0' if args.zero_above_lidar else ''})")
+        if K is not None:
+            points, used = visualize.backproject(depth, K, args.ply_max_depth)
+            point_colours = (rgb if rgb is not None else colour)[used]
+            visualize.write_ply(out / f"{stem}.ply", points, point_colours, binary=args.ply == "binary")
+            written.append(f"{stem}.ply ({len(points)} points)")
+        print(f"{stem}: " + ", ".join(written))
     return 0
 
 

@@ -718,7 +718,7 @@ class Trainer:
         if self.ctx.is_main:
             print(f"stopped at epoch {self.epoch}, {self.batch_in_epoch} steps into it; checkpoint "
                   f"{self.run_dir / 'last.pth'}; continue with\n"
-                  f"  python main.py --resume {self.run_dir / 'last.pth'}", flush=True)
+                  f"  {helper.main_command('--resume', self.run_dir / 'last.pth')}", flush=True)
         return 130
 
 
@@ -799,7 +799,8 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
             else:
                 helper.shutdown_distributed()
         if code == 0 and args.final_eval and ctx.is_main:
-            code = run_final_evaluation(trainer.run_dir / "best.pth", args)
+            chosen = "best" if args.final_eval is True else args.final_eval  # True: a run of an older version
+            code = run_final_evaluation(trainer.run_dir / f"{chosen}.pth", args)
         return code
     finally:
         for lock in locks:
@@ -833,7 +834,7 @@ def check_sync_bn(args: Namespace, ctx: helper.DistContext, explicit: set[str]) 
 
 
 def run_final_evaluation(checkpoint: Path, train_args: Namespace) -> int:
-    """--final-eval: evaluate the run's best checkpoint beside the classical fills (--baselines)."""
+    """--final-eval: evaluate the run's last (or best) checkpoint beside the classical fills (--baselines)."""
     argv = ["--evaluate", str(checkpoint), "--baselines", "--no-progress"]
     if train_args.max_val_samples:
         argv += ["--max-val-samples", str(train_args.max_val_samples)]

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import torch
 
-from dataloaders.depth_io import write_rgb
+from dataloaders.depth_io import write_mask_png, write_rgb
 from helper import WriteError, atomic_write, write_failure
 
 COLORMAP_IDS = {"turbo": cv2.COLORMAP_TURBO, "jet": cv2.COLORMAP_JET, "magma": cv2.COLORMAP_MAGMA,
@@ -176,8 +176,19 @@ def _vstack(tiles: list[np.ndarray], gap: int) -> np.ndarray:
 
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
     """H x W x 3 uint8 RGB -> PNG (atomic; ``WriteError`` when it cannot be written)."""
+    _write_png(write_rgb, path, image)
+
+
+def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
+    """H x W bool -> 8-bit single-channel PNG, 255 = true, 0 = false (atomic; ``WriteError`` when it cannot
+    be written)."""
+    _write_png(write_mask_png, path, mask)
+
+
+def _write_png(write, path: str | os.PathLike, array: np.ndarray) -> None:
+    """``write(path, array)``, its OSError turned into a one-line ``WriteError`` naming ``path``."""
     try:
-        write_rgb(path, image)
+        write(path, array)
     except OSError as exc:
         if exc.errno:
             raise write_failure(path, exc) from None

@@ -79,6 +79,17 @@ def write_rgb(path: str | os.PathLike, rgb: np.ndarray, durable: bool = True) ->
     _atomic_imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR), durable)
 
 
+def write_mask_png(path: str | os.PathLike, mask: np.ndarray, durable: bool = True) -> None:
+    """Write an H x W boolean mask as an 8-bit single-channel PNG, 255 = true, 0 = false (atomically;
+    fsynced unless not ``durable``)."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"write_mask_png: {path}: expected an H x W mask, got shape {mask.shape}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_imwrite(path, np.where(mask.astype(bool), 255, 0).astype(np.uint8), durable)
+
+
 def read_intrinsics_txt(path: str | os.PathLike) -> np.ndarray:
     """Read a ``depth_selection`` intrinsics file (9 numbers of a 3 x 3 K). Returns 3 x 3 float64."""
     path = Path(path)

@@ -317,7 +317,10 @@ class _SequenceDataset(FrameDataset):
         more = len(self.near_duplicates) - len(parts)
         n_frames = sum(len(found["frames"]) for found in self.near_duplicates.values())
         warnings.warn(f"{n_frames} training frame(s) left out as near-duplicates of the first validation frame of "
-                      f"their sequence (a car moving little between frames; --no-val-guard keeps them): "
+                      f"their sequence: each one's LiDAR, copied as it is, predicts that frame's held-out points "
+                      f"better than the frame's own points do, so a model could score there by recalling a "
+                      f"training scan (a car that moves little, or a coarse image where the fill of the frame's "
+                      f"own points is poor; --no-val-guard keeps them): "
                       + "; ".join(parts) + (f"; and {more} more sequence(s)" if more > 0 else ""), stacklevel=4)
 
     def _finish_listing(self, records: list[SampleRecord], where: str) -> None:

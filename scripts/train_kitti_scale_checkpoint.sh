@@ -29,10 +29,8 @@ RUN="$WORK/runs/kitti_scale_d_select"
 if [ -f "$RUN/last.pth" ]; then
   "$PY" main.py --resume "$RUN/last.pth" --epochs "$EPOCHS" --no-progress
 else
-  "$PY" main.py --data-folder "$DATA" --val full -m dense -i d -l 18 --width 16 --scaffold ipbasic \
-    --scaffold-head select --criterion l1 --crop 256 1216 --lr 2e-3 --lr-step 3 -b 4 --epochs "$EPOCHS" \
-    --threads 2 -w 0 --max-val-samples 16 --result-dir "$WORK/runs" --run-name kitti_scale_d_select \
-    --no-progress --vis-samples 1
+  "$PY" main.py --config configs/kitti_scale_checkpoint.toml --data-folder "$DATA" --epochs "$EPOCHS" \
+    --threads 2 -w 0 --result-dir "$WORK/runs" --no-progress
 fi
 
 "$PY" scripts/convergence.py "$RUN/val.csv"

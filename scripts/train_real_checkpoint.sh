@@ -29,9 +29,8 @@ LAST="$WORK/runs/real_rgbd_ipbasic/last.pth"
 if [ -f "$LAST" ]; then
   "$PY" main.py --resume "$LAST" --no-progress
 else
-  "$PY" main.py --data-folder "$WORK/targets" --val full -m dense -i rgbd -l 18 --width 16 --scaffold ipbasic \
-    --criterion l1 --crop 256 1216 --lr 2e-3 --lr-step 8 -b 4 --epochs "$EPOCHS" --threads 2 -w 0 \
-    --result-dir "$WORK/runs" --run-name real_rgbd_ipbasic --no-progress --vis-samples 1
+  "$PY" main.py --config configs/real_checkpoint.toml --data-folder "$WORK/targets" --epochs "$EPOCHS" \
+    --threads 2 -w 0 --result-dir "$WORK/runs" --no-progress
 fi
 
 "$PY" scripts/convergence.py "$WORK/runs/real_rgbd_ipbasic/val.csv"

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import random
+import shlex
 import signal
 import subprocess
 import sys
@@ -186,10 +187,13 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tiny_root, tmp_path):
     assert process.wait(timeout=60) == 130
     output = (tmp_path / "stdout.txt").read_text()
     assert "--resume" in output and "Traceback" not in output
+    # the line it prints can be pasted: this interpreter (a virtualenv's), not a bare "python"
+    pasted = shlex.split([line for line in output.splitlines() if "--resume" in line][-1])
+    assert pasted[0] in (sys.executable, os.path.relpath(sys.executable, REPO_ROOT)) and pasted[1] == "main.py"
     state = torch.load(run / "last.pth", weights_only=True)
     done = state["next_epoch"] * STEPS_PER_EPOCH + state["next_batch"]
     assert done == state["step"] and 1 <= done < 2 * STEPS_PER_EPOCH
-    resumed = subprocess.run(_train_command(tiny_root, results, "--resume", str(run / "last.pth")),
+    resumed = subprocess.run(pasted,
                              cwd=REPO_ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True,
                              text=True, timeout=120)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr

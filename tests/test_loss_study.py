@@ -1,4 +1,4 @@
-"""scripts/loss_study.py without training: command lines, step-time bookkeeping and the table."""
+"""experiments/loss_study.py without training: command lines, step-time bookkeeping and the table."""
 from __future__ import annotations
 
 import sys
@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT / "scripts"))
+sys.path.insert(0, str(REPO_ROOT / "experiments"))
 import loss_study  # noqa: E402
 import options  # noqa: E402
 

@@ -749,7 +749,7 @@ def test_final_eval_scores_the_split_and_the_thinned_lidar_that_val_csv_scored(t
     assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
                                "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--val", "full",
                                "--sparsify", "beams:4", "--scaffold", "ipbasic", "--no-tensorboard", "--run-name", "thin",
-                               "--final-eval")) == 0
+                               "--final-eval", "best")) == 0
     run = results / "thin"
     val_rmse = float(helper.CsvLog(run / "val.csv").read()[-1]["rmse"])
     record = json.loads((run / "eval_best_val.json").read_text())
@@ -772,7 +772,8 @@ def test_final_eval_and_evaluate_inherit_the_crop(tiny_root, tmp_path, capsys):
     results = tmp_path / "results"
     assert main.main(tiny_args(tiny_root, results, "-m", "dense", "-i", "d", "--width", "8", "--epochs", "1",
                                "-b", "2", "--max-train-samples", "2", "--max-val-samples", "2", "--crop", "32", "64",
-                               "--no-tensorboard", "--run-name", "crop", "--final-eval")) == 0
+                               "--no-tensorboard", "--run-name", "crop", "--final-eval", "best")) == 0
+    assert not (results / "crop" / "eval_last_select.json").exists()
     out = capsys.readouterr().out
     record = json.loads((results / "crop" / "eval_best_select.json").read_text())
     assert record["image_size"] == "32 x 64 pixels" and "devkit metrics on select, 32 x 64 pixels" in out

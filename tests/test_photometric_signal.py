@@ -1,4 +1,4 @@
-"""scripts/photometric_signal.py: the photometric loss's preference among depths, by region."""
+"""experiments/photometric_signal.py: the photometric loss's preference among depths, by region."""
 from __future__ import annotations
 
 import sys
@@ -10,7 +10,7 @@ import torch
 
 from tests.test_main import tiny_dataset_root
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import photometric_signal  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")

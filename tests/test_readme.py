@@ -213,7 +213,7 @@ def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch,
         assert code == 0, f"README line {command.line}: {command.text}"
         ran.append(command.text)
     assert (tmp_path / "results" / "quickstart" / "best.pth").is_file()
-    assert (tmp_path / "results" / "quickstart" / "eval_best_select.json").is_file()  # --final-eval
+    assert (tmp_path / "results" / "quickstart" / "eval_last_select.json").is_file()  # --final-eval
     assert list((tmp_path / "preds").glob("*.png")) and list((tmp_path / "submission").glob("*.png"))
     assert list((tmp_path / "out").glob("*.ply")) and not list((tmp_path / "out_one").glob("*.ply"))
     assert any("--data-layout folder" in text for text in ran) and len(ran) >= 8

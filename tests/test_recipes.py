@@ -1,6 +1,7 @@
-"""The recorded recipes and studies (scripts/train_*.sh, study_kitti_scale_berhu.sh, study_real_drive_photo.sh,
-study_stereo_targets.sh):
-every main.py command in them is one main.py accepts."""
+"""The recipes (configs/*.toml, read by ``main.py --config``), the recorded checkpoint trainings
+(scripts/train_*.sh) and studies (experiments/study_kitti_scale_berhu.sh, study_real_drive_photo.sh,
+study_stereo_targets.sh): every main.py command in them is one main.py accepts, and each recipe file gives
+exactly the options of the command line it replaced."""
 from __future__ import annotations
 
 import re
@@ -11,10 +12,12 @@ import pytest
 
 import options
 
-SCRIPTS_DIR = Path(__file__).resolve().parents[1] / "scripts"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS_DIR, EXPERIMENTS_DIR, CONFIGS_DIR = REPO_ROOT / "scripts", REPO_ROOT / "experiments", REPO_ROOT / "configs"
 # study_training_aids.sh builds its commands from a bash array: not parsed here
-SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), SCRIPTS_DIR / "study_kitti_scale_berhu.sh",
-                  SCRIPTS_DIR / "study_real_drive_photo.sh", SCRIPTS_DIR / "study_stereo_targets.sh"])
+SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), EXPERIMENTS_DIR / "study_kitti_scale_berhu.sh",
+                  EXPERIMENTS_DIR / "study_real_drive_photo.sh", EXPERIMENTS_DIR / "study_stereo_targets.sh"])
+CONFIGS = sorted(CONFIGS_DIR.glob("*.toml"))
 
 
 def main_commands(text: str) -> list[list[str]]:
@@ -57,8 +60,82 @@ def main_commands(text: str) -> list[list[str]]:
 
 def test_the_recipes_are_found():
     names = {path.name for path in SCRIPTS}
-    assert {"train_synthetic_scaffold.sh", "train_synthetic_selfsup.sh", "train_real_checkpoint.sh",
-            "train_kitti_scale_checkpoint.sh", "study_kitti_scale_berhu.sh"} <= names
+    assert {"train_real_checkpoint.sh", "train_kitti_scale_checkpoint.sh", "study_kitti_scale_berhu.sh"} <= names
+    assert {"quickstart.toml", "table3_photo.toml", "table3_sparse_photo.toml", "table3_dense.toml",
+            "synthetic_selfsup.toml", "synthetic_scaffold.toml", "real_drive_selfsup.toml", "real_checkpoint.toml",
+            "kitti_scale_checkpoint.toml"} <= {path.name for path in CONFIGS}
+
+
+def _from_config(name: str, *extra: str) -> dict:
+    args = vars(options.parse_args(["--config", str(CONFIGS_DIR / name), *extra]))
+    assert args.pop("config") == CONFIGS_DIR / name and len(args.pop("config_sha256")) == 64
+    return args
+
+
+def _from_flags(command: str) -> dict:
+    args = vars(options.parse_args(shlex.split(command)))
+    assert args.pop("config") is None and args.pop("config_sha256") is None
+    return args
+
+
+# The command lines the recipe files replaced (the README's quick start and the removed train_*.sh scripts,
+# speed and output-folder options left out): the files must train exactly the same runs.
+REPLACED = {
+    "quickstart.toml": "--train-mode sparse+photo --input rgbd --layers 18 --width 16 --lr 5e-4 --lr-step 4 "
+                       "--epochs 8 --max-train-samples 200 --max-val-samples 40 --scaffold ipbasic --w-photo 10 "
+                       "--run-name quickstart --final-eval",
+    "synthetic_selfsup.toml": "--train-mode sparse+photo --input rgbd --layers 18 --width 16 --lr 2e-4 --lr-step 2 "
+                              "--epochs 12 --max-val-samples 40 --scaffold ipbasic --w-photo 10 --photo-ssim "
+                              "--drop-input-points 0.5 --drop-input-sampling uniform --ema-decay 0.99 "
+                              "--run-name synthetic_selfsup --final-eval",
+    "synthetic_scaffold.toml": "--train-mode dense --input rgbd --layers 18 --width 16 --lr 2e-3 --lr-step 4 "
+                               "--epochs 12 --max-val-samples 40 --scaffold ipbasic --criterion l1 "
+                               "--run-name synthetic_scaffold --final-eval",
+    "kitti_scale_checkpoint.toml": "--val full -m dense -i d -l 18 --width 16 --scaffold ipbasic --scaffold-head "
+                                   "select --criterion l1 --crop 256 1216 --lr 2e-3 --lr-step 3 -b 4 --epochs 10 "
+                                   "--max-val-samples 16 --run-name kitti_scale_d_select --vis-samples 1",
+    "real_checkpoint.toml": "--val full -m dense -i rgbd -l 18 --width 16 --scaffold ipbasic --criterion l1 "
+                            "--crop 256 1216 --lr 2e-3 --lr-step 8 -b 4 --epochs 8 --run-name real_rgbd_ipbasic "
+                            "--vis-samples 1",
+    "real_drive_selfsup.toml": "--data-layout kitti_raw -i rgbd -l 18 --width 16 --scaffold ipbasic --lr 5e-4 "
+                               "--lr-step 8 -b 4 --epochs 5 -c berhu --drop-input-points 0.2 --ema-decay 0.99 "
+                               "-m sparse+photo --w-photo 10 --photo-ssim --photo-min-reproj --photo-automask "
+                               "--photo-min-parallax 2 --near-window 6 --run-name real_drive_selfsup",
+}
+
+
+@pytest.mark.parametrize("name", sorted(REPLACED))
+def test_a_recipe_file_gives_the_options_of_the_command_line_it_replaced(name):
+    assert _from_config(name) == _from_flags(REPLACED[name])
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda path: path.name)
+def test_every_recipe_parses_and_says_what_it_is(path):
+    _from_config(path.name)
+    comments = [line for line in path.read_text().splitlines() if line.startswith("#")]
+    assert len(comments) >= 3 and f"--config configs/{path.name}" in "\n".join(comments), \
+        f"{path.name}: say in comments what it reproduces and the command that runs it"
+
+
+@pytest.mark.parametrize("row, paper_rmse", [("photo", "1901.16"), ("sparse_photo", "1384.85"), ("dense", "878.56")])
+def test_the_table3_recipes_are_the_papers_setting_and_name_its_number(row, paper_rmse):
+    path = CONFIGS_DIR / f"table3_{row}.toml"
+    assert f"RMSE {paper_rmse} mm" in path.read_text()
+    args = _from_config(path.name)
+    mode = {"photo": "photo", "sparse_photo": "sparse+photo", "dense": "dense"}[row]
+    assert (args["train_mode"], args["input"], args["layers"], args["width"], args["lr"], args["epochs"]) == \
+        (mode, "rgbd", 34, 64, 1e-5, 12)
+    assert (args["lr_step"], args["lr_gamma"], args["batch_size"], args["scaffold"], args["val"]) == \
+        (5, 0.5, 8, "none", "select")
+    if "photo" in mode:
+        assert (args["w_photo"], args["w_smooth"]) == (0.1, 0.1)
+
+
+def test_the_command_line_wins_over_the_recipe():
+    args = _from_config("quickstart.toml", "--lr", "1e-3", "--epochs", "2", "--layers", "34")
+    assert (args["lr"], args["epochs"], args["layers"], args["width"]) == (1e-3, 2, 34, 16)
+    before = _from_config("quickstart.toml")
+    assert _from_config("quickstart.toml", "--lr", "1e-3") == {**before, "lr": 1e-3}
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda path: path.name)
@@ -70,8 +147,7 @@ def test_every_main_command_of_a_recipe_parses(script):
 
 
 def test_the_self_supervised_recipe_is_the_measured_one():
-    (argv,) = main_commands((SCRIPTS_DIR / "train_synthetic_selfsup.sh").read_text())
-    args = options.parse_args(argv)
+    args = options.parse_args(["--config", str(CONFIGS_DIR / "synthetic_selfsup.toml")])
     assert (args.train_mode, args.scaffold, args.w_photo, args.lr, args.lr_step, args.epochs) == \
         ("sparse+photo", "ipbasic", 10.0, 2e-4, 2, 12)
     assert (args.photo_ssim, args.drop_input_points, args.drop_input_sampling, args.ema_decay) == \
@@ -80,7 +156,7 @@ def test_the_self_supervised_recipe_is_the_measured_one():
 
 
 def test_the_real_drive_study_runs_sparse_against_sparse_photo_with_and_without_the_masks_and_windows():
-    commands = main_commands((SCRIPTS_DIR / "study_real_drive_photo.sh").read_text())
+    commands = main_commands((EXPERIMENTS_DIR / "study_real_drive_photo.sh").read_text())
     trainings = [options.parse_args(argv) for argv in commands if "--evaluate" not in argv]
     modes = {(a.train_mode, a.photo_min_reproj, a.photo_automask, a.photo_min_parallax, a.near_window)
              for a in trainings}
@@ -92,7 +168,7 @@ def test_the_real_drive_study_runs_sparse_against_sparse_photo_with_and_without_
 
 
 def test_the_stereo_study_fine_tunes_with_berhu_and_l1_from_the_shipped_checkpoint():
-    commands = main_commands((SCRIPTS_DIR / "study_stereo_targets.sh").read_text())
+    commands = main_commands((EXPERIMENTS_DIR / "study_stereo_targets.sh").read_text())
     runs = [options.parse_args(argv) for argv in commands]
     assert sorted(a.criterion for a in runs) == ["berhu", "l1"]
     assert {str(a.init_from) for a in runs} == {"checkpoints/synthetic_kitti_scale_d_select.pth"}

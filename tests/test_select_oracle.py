@@ -1,4 +1,4 @@
-"""scripts/select_oracle.py: the per-pixel oracle over the select head's candidates."""
+"""experiments/select_oracle.py: the per-pixel oracle over the select head's candidates."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import torch
 
 from tests.test_main import tiny_dataset_root
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import select_oracle  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")

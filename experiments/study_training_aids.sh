@@ -2,7 +2,7 @@
 # The training-aids study of the README ("Training aids for short runs"): sparse+photo with and
 # without --init-depth auto / --drop-input-points / a larger --w-smooth, and supervised `dense`, at
 # an equal budget of 100 steps (200 samples x 4 epochs), two runs at a time with one thread each.
-# Usage: bash scripts/study_training_aids.sh [RESULT_DIR]   (default results/training_aids)
+# Usage: bash experiments/study_training_aids.sh [RESULT_DIR]   (default results/training_aids)
 # Prints each run's val RMSE (mm, semi-dense GT of 40 val_selection_cropped frames) after epoch 3.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -1,8 +1,8 @@
 """Does the photometric loss know the right depth on this data? A diagnostic for self-supervision.
 
-    python scripts/photometric_signal.py [--samples 20] [main.py data options ...]
-    python scripts/photometric_signal.py --data-folder RAW --data-layout kitti_raw --samples 20
-    python scripts/photometric_signal.py --checkpoint A.pth --checkpoint B.pth --split val [data options ...]
+    python experiments/photometric_signal.py [--samples 20] [main.py data options ...]
+    python experiments/photometric_signal.py --data-folder RAW --data-layout kitti_raw --samples 20
+    python experiments/photometric_signal.py --checkpoint A.pth --checkpoint B.pth --split val [data options ...]
 
 For evenly spaced training samples of the data that ``main.py`` would train on (the same data
 options: ``--data-folder``, ``--data-layout``, ``--drives``, ``--crop``, ``--near-window``, ...;

@@ -2,7 +2,7 @@
 # Self-made targets from stereo (scripts/stereo_targets.py) on the real frames of ../shared/realdata, as
 # measured in the README ("Self-made targets from a stereo recording"), recorded as a script.
 #
-#   bash scripts/study_stereo_targets.sh [REALDATA] [WORK]
+#   bash experiments/study_stereo_targets.sh [REALDATA] [WORK]
 #
 # 1. The targets of the one real stereo frame with KITTI's GT (kitti_dc_gt, drive 0035 frame 5, both
 #    cameras), scored against that GT (scripts/score_targets.py; the GT is only read there).

@@ -1,7 +1,7 @@
 """How much a per-pixel choice among nearby LiDAR depths could gain over IP-Basic (an upper bound).
 
-    .venv/bin/python scripts/select_oracle.py         # ../shared/realdata/kitti_dc_gt, both splits
-    .venv/bin/python scripts/select_oracle.py --data-folder D --splits full --out docs/results/real
+    .venv/bin/python experiments/select_oracle.py         # ../shared/realdata/kitti_dc_gt, both splits
+    .venv/bin/python experiments/select_oracle.py --data-folder D --splits full --out docs/results/real
 
 For every frame with semi-dense GT of a folder in the official KITTI depth-completion layout, three
 predictions are scored with the devkit metrics (RMSE / MAE in mm, means over frames):

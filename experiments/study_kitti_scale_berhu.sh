@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The KITTI-scale loss study of README "Training at KITTI's pixel scale", recorded as a script.
 #
-#   bash scripts/study_kitti_scale_berhu.sh DATA [TARGETS] [WORK] [REAL]
+#   bash experiments/study_kitti_scale_berhu.sh DATA [TARGETS] [WORK] [REAL]
 #
 # DATA: the KITTI-scale synthetic set (scripts/train_kitti_scale_checkpoint.sh makes it in
 # results/kitti_scale/synthetic_kitti_scale; or scripts/make_synthetic_kitti.py --kitti-size).

@@ -4,9 +4,9 @@ Trains ``main.py -m sparse+photo`` once per (dataset, variant) with the same net
 and seed, then reads the validation metrics of the final network (semi-dense GT, dense GT over the
 full frame and over the top region without LiDAR) and the time per step from the run's logs:
 
-    python scripts/loss_study.py                       # the whole grid (resumable)
-    python scripts/loss_study.py --variants paper ssim --datasets static
-    python scripts/loss_study.py --table-only          # rewrite the tables from the stored results
+    python experiments/loss_study.py                       # the whole grid (resumable)
+    python experiments/loss_study.py --variants paper ssim --datasets static
+    python experiments/loss_study.py --table-only          # rewrite the tables from the stored results
 
 Datasets: the embedded synthetic KITTI set (``static``: parked cars only) and the same scenes with
 ``--moving-cars`` cars driving (``moving``), both generated once into ``--cache-dir``.

@@ -2,7 +2,7 @@
 # sparse vs sparse+photo on the real Udacity drive (README: "Does the photometric term earn its place?"),
 # recorded as a script.
 #
-#   bash scripts/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR] [SEED ...]      (seeds 0 1 2 by default)
+#   bash experiments/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR] [SEED ...]      (seeds 0 1 2 by default)
 #
 # Data: the 40 real KITTI raw frames of ../shared/realdata/udacity_sfnd_kitti as a raw tree
 # (scripts/link_udacity_raw.sh); frames 36-39 are the val block, scored on their held-out LiDAR (10 % of
@@ -73,4 +73,4 @@ for path in sys.argv[1:]:
     print("   ".join(row))
 EOF
 echo "photometric error above the LiDAR on the val frames (columns folder/last; 'fill x1' = IP-Basic):"
-"$PY" scripts/photometric_signal.py --data-folder "$RAW" --data-layout kitti_raw --split val "${checkpoints[@]}"
+"$PY" experiments/photometric_signal.py --data-folder "$RAW" --data-layout kitti_raw --split val "${checkpoints[@]}"
