@@ -276,7 +276,7 @@ def _add_loss_options(group) -> None:
                             "error, L2 beyond: MAE and RMSE both count)")
     group.add_argument("--w-photo", type=float, default=0.1,
                        help="photometric loss weight (beta1; the paper's 0.1; with --scaffold the quick start "
-                            "uses 10: README, 'The photometric weight')")
+                            "uses 10: docs/photometric_term.md)")
     group.add_argument("--w-smooth", type=float, default=None,
                        help="smoothness loss weight (beta2; default 0.1, or the --loss-preset's)")
     group.add_argument("--photo-scales", type=int, nargs="+", default=None, metavar="S",

@@ -4,7 +4,6 @@ PNG, colour PNG, the mask of the rows the LiDAR covers, coloured PLY point cloud
 """
 from __future__ import annotations
 
-import hashlib
 import sys
 from argparse import Namespace
 from pathlib import Path
@@ -14,6 +13,7 @@ import torch
 
 import options
 import visualize
+from config_file import file_sha256
 from model import DepthCompletionNet
 from wiring import InputError, amp_settings, check_keep_lidar, check_network_options, load_model, predict_batch
 
@@ -123,15 +123,6 @@ def ignored_by_predict(explicit: set[str], method: str = "network") -> list[str]
     return sorted(explicit - PREDICT_USES - network)
 
 
-def file_sha256(path: Path) -> str:
-    """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def describe_checkpoint(path: Path, state: dict, config: dict) -> str:
     """One line: the checkpoint file, the first 12 hex digits of its SHA-256, its network (and the epoch
     its saved metrics come from, when it has them), e.g. ``checkpoint: best.pth (sha256 1a2b3c4d5e6f),
@@ -147,7 +138,7 @@ def describe_checkpoint(path: Path, state: dict, config: dict) -> str:
 
 # --method nearest / ip_basic: evaluate.baseline_fill (the --baselines fills) and what it runs
 CLASSICAL_METHODS = {"nearest": "nearest-neighbour fill of the LiDAR",
-                     "ip_basic": "IP-Basic (fast: 5 x 5 diamond dilation, extension to the top, Gaussian blur)"}
+                     "ip_basic": "IP-Basic fast: 5 x 5 diamond dilation, extension to the top, Gaussian blur"}
 
 
 def classical_fill(sparse: np.ndarray, method: str, keep_lidar: bool = False) -> np.ndarray:
@@ -244,7 +235,7 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     --sparse (--method nearest / ip_basic: no checkpoint; --rgb only colours the point cloud). ``argv``: the
     command line, to refuse the options that --predict would ignore (a network option that disagrees with the
     checkpoint, training and data options; with a classical fill, every network option)."""
-    from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png
+    from dataloaders.depth_io import read_depth_png, read_rgb
     explicit = options.explicit_options(argv)
     ignored = ignored_by_predict(explicit, args.method)
     if ignored:
@@ -271,7 +262,7 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
                                   args.channels_last)
     else:
         pairs = pair_predict_inputs(args, "d", f"--method {args.method} fills the LiDAR")
-        described = f"method: {args.method}, {CLASSICAL_METHODS[args.method]} (no network, no checkpoint)"
+        described = f"method: {args.method} ({CLASSICAL_METHODS[args.method]}; as --baselines), no network or checkpoint"
 
         def complete(rgb, sparse):
             return classical_fill(sparse, args.method, args.keep_lidar)
@@ -292,7 +283,7 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
         valid = lidar_rows(sparse) if sparse is not None else None
         if valid is not None and args.zero_above_lidar:
             depth = np.where(valid, depth, 0.0).astype(np.float32)
-        write_depth_png(out / f"{stem}_depth.png", depth)
+        visualize.save_depth_png(out / f"{stem}_depth.png", depth)
         max_depth = args.vis_max_depth or _display_max_depth(depth, sparse)
         colour = visualize.colorize_depth(depth, max_depth, args.colormap)
         visualize.save_image(out / f"{stem}_depth_color.png",

@@ -59,7 +59,7 @@ def scaffold_fill(sparse, kind: str):
 # third. A multiplicative residual has to move such a pixel by a factor 2-5, which the L1-trained
 # residual networks here did not learn to do; choosing the far (or near) depth of its window is one
 # softmax away. (Measured: it trains, but at the budgets of this project it has not beaten the
-# residual head; README, "Beyond the paper".)
+# residual head; docs/scaffold.md.)
 #
 #   m     = sum_k w_k c_k,            w = softmax(z) over K candidates, c_0 = the scaffold
 #   depth = (s + g (m - s)) x exp(r), g = clamp(g_raw, 0, 1) with a straight-through gradient

@@ -10,7 +10,7 @@ problem of a temporal pair). The photometric error (SSIM + L1, ``criteria.photom
 averaged over a ``window`` x ``window`` patch before the candidates are compared: one pixel's error is
 too noisy to decide by (on the real KITTI frame with GT, deciding per pixel made the depth 7-24 % worse
 in RMSE than IP-Basic, a 9 x 9 patch 25-32 % better; on the synthetic world the picks do not help at
-all: README, "Self-made targets from a stereo recording").
+all: docs/self_made_targets.md).
 
 Conventions: tensors ``N x C x H x W``; depth in metres, 0 = none; images 0..255; ``K`` the 3 x 3
 pixel-centre intrinsics shared by both rectified cameras; ``T_cur_to_other`` the 4 x 4 rigid transform

@@ -14,7 +14,7 @@ power loss) resumes from its last ``last.pth`` (written when an epoch's training
 validation, at each epoch end, and every --save-every-steps steps); rows logged after that
 checkpoint are dropped from the CSV logs and rebuilt, so no epoch appears twice or blank.
 
-Reliability (README "What survives what"): one process per run folder (``helper.RunLock``); a bad
+Reliability (docs/training.md, "What survives what"): one process per run folder (``helper.RunLock``); a bad
 data file or another error between steps saves a resumable ``last.pth`` first (never one with
 non-finite weights); options given again on ``--resume`` (``--lr``, ``--weight-decay``,
 ``--lr-step``, ``--lr-gamma``) take effect; a mid-epoch resume refuses a changed training set.

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import torch
 
-from dataloaders.depth_io import write_mask_png, write_rgb
+from dataloaders.depth_io import write_depth_png, write_mask_png, write_rgb
 from helper import WriteError, atomic_write, write_failure
 
 COLORMAP_IDS = {"turbo": cv2.COLORMAP_TURBO, "jet": cv2.COLORMAP_JET, "magma": cv2.COLORMAP_MAGMA,
@@ -183,6 +183,11 @@ def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
     """H x W bool -> 8-bit single-channel PNG, 255 = true, 0 = false (atomic; ``WriteError`` when it cannot
     be written)."""
     _write_png(write_mask_png, path, mask)
+
+
+def save_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
+    """H x W metres -> KITTI uint16 depth PNG (atomic; ``WriteError`` when it cannot be written)."""
+    _write_png(write_depth_png, path, depth)
 
 
 def _write_png(write, path: str | os.PathLike, array: np.ndarray) -> None:

@@ -10,7 +10,7 @@ Why the check uses windows of several frames: between consecutive scans of a slo
 Velodyne's scan rings sit at nearly the same place relative to the sensor, so nearest-neighbour
 pairs partly match a ring to itself and ICP under-estimates the motion (on the Udacity drive, about a
 fifth short over one frame, 4-5 % over three). Over 12 frames (1-3 m) the rings no longer line up and the
-estimate settles (``scripts/check_pose_lidar.py``, README "PnP poses against the LiDAR").
+estimate settles (``scripts/check_pose_lidar.py``, docs/poses.md).
 """
 from __future__ import annotations
 

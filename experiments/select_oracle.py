@@ -13,7 +13,7 @@ predictions are scored with the devkit metrics (RMSE / MAE in mm, means over fra
 
 An oracle sees the GT: it bounds what ``--scaffold-head select`` could reach with a perfect choice,
 it is not a method. The gap between the bound and what a trained network reaches says whether the
-candidates or the learning of the choice is what limits it (README, "Beyond the paper").
+candidates or the learning of the choice is what limits it (docs/scaffold.md).
 """
 from __future__ import annotations
 

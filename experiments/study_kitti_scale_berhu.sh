@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The KITTI-scale loss study of README "Training at KITTI's pixel scale", recorded as a script.
+# The KITTI-scale loss study of docs/real_frames.md ("Training at KITTI's pixel scale"), recorded as a script.
 #
 #   bash experiments/study_kitti_scale_berhu.sh DATA [TARGETS] [WORK] [REAL]
 #

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# sparse vs sparse+photo on the real Udacity drive (README: "Does the photometric term earn its place?"),
+# sparse vs sparse+photo on the real Udacity drive (docs/photometric_term.md: "Does the photometric term earn its place?"),
 # recorded as a script.
 #
 #   bash experiments/study_real_drive_photo.sh [SHARED_REALDATA] [WORK_DIR] [SEED ...]      (seeds 0 1 2 by default)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Self-made targets from stereo (scripts/stereo_targets.py) on the real frames of ../shared/realdata, as
-# measured in the README ("Self-made targets from a stereo recording"), recorded as a script.
+# measured in docs/self_made_targets.md ("Self-made targets from a stereo recording"), recorded as a script.
 #
 #   bash experiments/study_stereo_targets.sh [REALDATA] [WORK]
 #

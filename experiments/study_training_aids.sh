@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The training-aids study of the README ("Training aids for short runs"): sparse+photo with and
+# The training-aids study of docs/training_aids.md ("Training aids for short runs"): sparse+photo with and
 # without --init-depth auto / --drop-input-points / a larger --w-smooth, and supervised `dense`, at
 # an equal budget of 100 steps (200 samples x 4 epochs), two runs at a time with one thread each.
 # Usage: bash experiments/study_training_aids.sh [RESULT_DIR]   (default results/training_aids)

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_utils as xu  # noqa: E402
 
 CPU_DEFAULTS = {"train_samples": 200, "epochs": 6, "val_samples": 50}
-# Beyond the paper: the training aids of the README's previous quick start (main.py --help, "loss").
+# Beyond the paper: the training aids of an earlier quick start (docs/training_aids.md) (main.py --help, "loss").
 AIDS = ("--drop-input-points", "0.5", "--w-smooth", "0.5")
 SCAFFOLD_SELF = ("--scaffold", "ipbasic", "--lr", "2e-4")  # the last --lr wins over the scale's
 # (run key, train mode, title, paper KITTI val RMSE in mm (Table 3) or None, extra main.py options)

@@ -63,7 +63,7 @@ def test_synthetic_dataset_folder_follows_the_umask(tmp_path, umask, monkeypatch
 
 
 def test_images_and_intrinsics_are_fsynced_and_the_synthetic_set_syncs_once(tmp_path, monkeypatch):
-    """The README's promise for run folders: temporary file, fsync, rename (the image writers skipped the
+    """The promise of docs/training.md ("What survives what") for run folders: temporary file, fsync, rename (the image writers skipped the
     fsync). The synthetic generator writes thousands of files without one (~7 ms each) and syncs once
     before its completion marker."""
     from dataloaders import depth_io

@@ -7,7 +7,9 @@ to the README's). CI's ``.ci/run`` must hold the README's test command verbatim.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
+import json
 import re
 import shlex
 import subprocess
@@ -117,8 +119,12 @@ def test_readme_command_parses(command: Command, capsys):
         _parse(lambda argv: _parse_only(module.main, argv), args, command, capsys)
     elif program == "python3.11":
         assert args == ["-m", "venv", ".venv"], command.text
-    elif program == ".venv/bin/pip":
-        assert args[:2] == ["install", "-r"] and (REPO_ROOT / args[2]).is_file(), command.text
+    elif program == ".venv/bin/pip" and args[:2] == ["install", "-r"]:
+        assert (REPO_ROOT / args[2]).is_file(), command.text
+    elif program == ".venv/bin/pip":  # the CUDA build of the pinned torch, from PyTorch's index
+        pinned = re.search(r"^torch==\S+", (REPO_ROOT / "requirements.txt").read_text(), flags=re.M).group(0)
+        assert args[:2] == ["install", pinned] and args[2] == "--index-url", command.text
+        assert re.fullmatch(r"https://download\.pytorch\.org/whl/cu\d+", args[3]), command.text
     elif program == PYTHON:
         assert args[:2] == ["-m", "pytest"], command.text
     elif program == "bash":
@@ -189,8 +195,13 @@ def _cheap(command: Command) -> bool:
         return False
     if "--help" in args or any(a.startswith(("/", "..")) for a in args):
         return False
-    inputs = [args[i + 1] for i, a in enumerate(args[:-1]) if a in INPUT_OPTIONS]
+    inputs = [args[i + 1] for i, a in enumerate(args[:-1]) if a in INPUT_OPTIONS and not args[i + 1].startswith("-")]
     return all(Path(path).exists() for path in inputs)
+
+
+def _with_repo_configs(args: list[str]) -> list[str]:
+    """``--config configs/X.toml`` made absolute: the cheap commands run in a scratch folder."""
+    return [str(REPO_ROOT / a) if i and args[i - 1] == "--config" else a for i, a in enumerate(args)]
 
 
 def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch, one_thread):
@@ -200,6 +211,7 @@ def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch,
     ran = []
     for command in filter(_cheap, COMMANDS):
         program, args = command.program()
+        args = _with_repo_configs(args)
         if program == "scripts/make_generic_folder.py":
             code = make_generic_folder.main(args + ["--synthetic-root", str(tiny_set)])
         elif "--evaluate" in args or "--predict" in args:
@@ -212,8 +224,30 @@ def test_cheap_readme_commands_run_on_tiny_data(tiny_set, tmp_path, monkeypatch,
             code = main.main(args + data + TINY_TRAINING)
         assert code == 0, f"README line {command.line}: {command.text}"
         ran.append(command.text)
-    assert (tmp_path / "results" / "quickstart" / "best.pth").is_file()
-    assert (tmp_path / "results" / "quickstart" / "eval_last_select.json").is_file()  # --final-eval
+    quick_start = tmp_path / "results" / "quickstart"
+    assert (quick_start / "last.pth").is_file() and (quick_start / "eval_last_select.json").is_file()  # --final-eval
+    recorded = json.loads((quick_start / "args.json").read_text())
+    assert recorded["config"] == str(REPO_ROOT / "configs" / "quickstart.toml") and len(recorded["config_sha256"]) == 64
     assert list((tmp_path / "preds").glob("*.png")) and list((tmp_path / "submission").glob("*.png"))
-    assert list((tmp_path / "out").glob("*.ply")) and not list((tmp_path / "out_one").glob("*.ply"))
+    assert list((tmp_path / "out").glob("*.ply")) and list((tmp_path / "out").glob("*_valid.png"))
+    assert list((tmp_path / "out_fill").glob("*_depth.png")) and not list((tmp_path / "out_fill").glob("*.ply"))
     assert any("--data-layout folder" in text for text in ran) and len(ran) >= 8
+
+
+# ============================================================================ what the README says
+
+def test_the_readme_is_a_short_manual():
+    assert len(README.read_text().splitlines()) <= 300, "studies and measurements belong in docs/ (docs/README.md)"
+
+
+def test_the_quick_start_is_two_short_commands():
+    lines = README.read_text().split("## Quick start", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0].splitlines()
+    assert len(lines) == 2 and lines[0].endswith(".venv/bin/python main.py --config configs/quickstart.toml")
+    assert len(lines[0]) <= 160
+
+
+def test_the_shipped_checkpoints_hashes_are_the_files():
+    text = README.read_text()
+    for path in sorted((REPO_ROOT / "checkpoints").glob("*.pth")):
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        assert f"`{path.name}` `{digest}`" in text, f"README: the SHA-256 of {path.name} is {digest}"

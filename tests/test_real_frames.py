@@ -46,7 +46,7 @@ def test_shipped_checkpoint_on_the_real_frames_with_semi_dense_gt():
 
 
 def test_kitti_scale_checkpoint_beats_ip_basic_on_the_real_frames():
-    """Measured when shipped (README): trained on the KITTI-scale synthetic world only, it is below IP-Basic
+    """Measured when shipped (docs/real_frames.md): trained on the KITTI-scale synthetic world only, it is below IP-Basic
     in RMSE and MAE on both splits (by 0.1-2 %: a regression guard, not the issue's 5 % target). With
     --keep-lidar its MAE falls further (-3.9 / -2.2 % vs IP-Basic), and stays below IP-Basic's with the LiDAR
     kept too, at the same RMSE."""

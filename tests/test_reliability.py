@@ -1,7 +1,7 @@
 """Reliability faults of issue 12: no silent wrong result, no lost epoch, no corrupt run.
 
 Each test reproduces one fault the way a user meets it (tiny synthetic set, ResNet-18 width 8, batch 1,
-4 training steps per epoch, CPU) and checks the behaviour README "What survives what" promises.
+4 training steps per epoch, CPU) and checks the behaviour docs/training.md ("What survives what") promises.
 """
 from __future__ import annotations
 
@@ -470,7 +470,7 @@ def test_predict_still_writes_every_output(predict_files):
     ckpt, folders, out = predict_files
     assert _predict(ckpt, folders, out) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        f"{stem}{suffix}" for stem in "abc" for suffix in ("_depth.png", "_depth_color.png", ".ply"))
+        f"{stem}{suffix}" for stem in "abc" for suffix in ("_depth.png", "_depth_color.png", "_valid.png", ".ply"))
 
 
 # ============================================================================ 11. pose cache
