@@ -809,3 +809,16 @@ def test_evaluate_keeps_the_val_split_of_a_run_on_the_embedded_synthetic_set():
     argv = ["--evaluate", "x.pth", "--data-folder", "/data/kitti"]  # other data: the layout's default split
     merged = evaluate._inherit_data_options(options.parse_args(argv), saved, options.explicit_options(argv))
     assert merged.val == "select"
+
+
+def test_a_warning_is_one_line(tmp_path):
+    """Python's default format prints the source line of the call after the message."""
+    import subprocess
+    import sys
+    done = subprocess.run([sys.executable, "main.py", "-m", "dense", "--w-smooth", "0.5", "--cpu", "--data-folder",
+                           str(tmp_path / "none")], cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                          text=True, timeout=120)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 2, done.stderr
+    assert "UserWarning: --w-smooth 0.5 has no effect with --train-mode dense" in lines[0]
+    assert lines[1].startswith("main.py: error: --data-folder")
