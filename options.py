@@ -376,7 +376,16 @@ def _add_eval_options(group) -> None:
                             "project's best on real KITTI frames), or no network with --method nearest|ip_basic")
     group.add_argument("--rgb", type=Path, default=None, help="with --predict: image file or folder")
     group.add_argument("--sparse", type=Path, default=None,
-                       help="with --predict: sparse depth PNG (uint16, metres x 256) or folder")
+                       help="with --predict: sparse depth PNG (uint16, metres x 256), a LiDAR point cloud (KITTI "
+                            "Velodyne .bin, or an N x 3 / N x 4 .npy of x, y, z [, reflectance] in metres; needs "
+                            "--calib or --lidar-to-camera), or a folder of them")
+    group.add_argument("--calib", type=Path, default=None, metavar="DATE_DIR|FILE",
+                       help="with --predict and .bin / .npy point clouds: a KITTI raw date folder "
+                            "(calib_cam_to_cam.txt + calib_velo_to_cam.txt; --camera picks the camera) or a KITTI "
+                            "object-benchmark calibration file (P2, R0_rect, Tr_velo_to_cam)")
+    group.add_argument("--lidar-to-camera", type=Path, default=None, metavar="FILE",
+                       help="with --predict and .bin / .npy point clouds of any rig: the 4 x 4 (or 3 x 4) "
+                            "LiDAR-to-camera transform (16 or 12 numbers); K comes from --intrinsics")
     group.add_argument("--intrinsics", type=Path, default=None,
                        help="with --predict: 9-number K file, folder of them, or KITTI calib_cam_to_cam.txt "
                             "(for the .ply point clouds; without it only the depth PNGs are written)")
@@ -627,9 +636,9 @@ def _check_actions(args: argparse.Namespace) -> None:
     if args.predict is not None and args.out is None:
         raise ValueError("--predict needs --out DIR")
     if args.predict is None:
-        for name in ("rgb", "sparse", "intrinsics", "out"):
+        for name in ("rgb", "sparse", "intrinsics", "out", "calib", "lidar_to_camera"):
             if getattr(args, name) is not None:
-                raise ValueError(f"--{name} is only used with --predict")
+                raise ValueError(f"--{name.replace('_', '-')} is only used with --predict")
         if args.color_bar:
             raise ValueError("--color-bar is only used with --predict")
         if args.zero_above_lidar:

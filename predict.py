@@ -14,6 +14,8 @@ import torch
 import options
 import visualize
 from config_file import file_sha256
+from dataloaders.point_clouds import (POINT_SUFFIXES, LidarProjection, is_point_cloud, lidar_projection,
+                                      point_cloud_depth)
 from model import DepthCompletionNet
 from wiring import InputError, amp_settings, check_keep_lidar, check_network_options, load_model, predict_batch
 
@@ -31,7 +33,13 @@ def list_files(path: Path | None, suffixes: tuple[str, ...], option: str) -> dic
         return {path.stem: path}
     if not path.is_dir():
         raise InputError(f"{option} {path}: no such file or folder")
-    files = {p.stem: p for p in sorted(path.iterdir()) if p.suffix.lower() in suffixes and p.is_file()}
+    files = {}
+    for file in sorted(path.iterdir()):
+        if file.suffix.lower() in suffixes and file.is_file():
+            if file.stem in files:
+                raise InputError(f"{option} {path}: {files[file.stem].name} and {file.name} are the same frame: "
+                                 "keep one kind of file per frame")
+            files[file.stem] = file
     if not files:
         raise InputError(f"{option} {path}: no {'/'.join(suffixes)} files in the folder")
     return files
@@ -47,13 +55,14 @@ def pair_predict_inputs(args: Namespace, modality: str, who: str | None = None
     """(stem, rgb file or None, sparse file or None) per sample, paired by file stem. ``who``: what reads the
     inputs, for the message of a missing one (default: the checkpoint's network, which takes ``modality``)."""
     rgbs = list_files(args.rgb, IMAGE_SUFFIXES, "--rgb")
-    sparses = {_kitti_partner_stem(stem): path for stem, path in list_files(args.sparse, (".png",), "--sparse").items()}
+    sparses = {_kitti_partner_stem(stem): path
+               for stem, path in list_files(args.sparse, (".png", *POINT_SUFFIXES), "--sparse").items()}
     needs_image, needs_depth = modality != "d", modality.endswith("d")
     who = who or f"the checkpoint's network takes input {modality!r}"
     if needs_image and not rgbs:
         raise InputError(f"{who}: give --rgb")
     if needs_depth and not sparses:
-        raise InputError(f"{who}: give --sparse (uint16 PNG)")
+        raise InputError(f"{who}: give --sparse (uint16 depth PNGs, or .bin / .npy point clouds)")
     if len(rgbs) == 1 and len(sparses) == 1:  # two single files pair whatever their names
         return [(next(iter(rgbs)), next(iter(rgbs.values())), next(iter(sparses.values())))]
     stems = sorted(rgbs) if rgbs else sorted(sparses)
@@ -108,7 +117,8 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str, image: Pa
 
 # What --predict reads besides the network options (checked against the checkpoint's network instead);
 # every other option given with it (a dataset's, a training's, a loss's, an evaluation's) is refused.
-PREDICT_USES = {"predict", "rgb", "sparse", "intrinsics", "camera", "out", "ply", "ply_max_depth", "color_bar",
+PREDICT_USES = {"predict", "rgb", "sparse", "calib", "lidar_to_camera", "intrinsics", "camera", "out", "ply",
+                "ply_max_depth", "color_bar",
                 "keep_lidar", "vis_max_depth", "colormap", "cpu", "threads", "amp", "channels_last", "no_progress",
                 "method", "zero_above_lidar"}
 # What only a network uses besides the network options: refused with --method nearest / ip_basic.
@@ -184,12 +194,45 @@ def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.n
                          keep_lidar=keep_lidar).cpu().numpy()[0, 0]
 
 
-def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path
-                         ) -> dict[str, np.ndarray | None]:
-    """Read every input (image, sparse depth, K) and check that they agree and that --out is writable,
-    so that a bad file stops --predict before anything is written: InputError naming the file.
-    Returns {stem: its 3 x 3 K (None without --intrinsics)}."""
-    from dataloaders.depth_io import read_depth_png, read_rgb
+def predict_projection(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]]
+                       ) -> LidarProjection | None:
+    """How the point clouds of --sparse land in the camera (--calib, or --lidar-to-camera with --intrinsics);
+    None when --sparse holds depth PNGs only. InputError naming the option and the file."""
+    clouds = [path for _, _, path in pairs if path is not None and is_point_cloud(path)]
+    if not clouds:
+        for name in ("calib", "lidar_to_camera"):
+            if getattr(args, name) is not None:
+                raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: only used for point clouds "
+                                 "(.bin / .npy) in --sparse, and it holds depth PNGs")
+        return None
+    try:
+        return lidar_projection(args.calib, args.lidar_to_camera, args.intrinsics, args.camera)
+    except (ValueError, OSError) as exc:  # the readers name the file
+        raise InputError(f"--sparse {clouds[0]}: {exc}" if not str(exc).startswith("--") else str(exc)) from None
+
+
+def read_sparse(path: Path, projection: LidarProjection | None, image_hw: tuple[int, int] | None) -> np.ndarray:
+    """H x W metres (0 = no point) of a --sparse file: a depth PNG, or a point cloud projected with
+    ``projection`` into an ``image_hw`` image (the image's size, else the calibration's)."""
+    from dataloaders.depth_io import read_depth_png
+    if not is_point_cloud(path):
+        return read_depth_png(path)
+    size = image_hw or projection.image_hw
+    if size is None:
+        raise ValueError(f"{path}: a point cloud needs the image's size: give --rgb (or --calib DATE_DIR, whose "
+                         "S_rect says it)")
+    if image_hw is not None and projection.image_hw is not None and tuple(image_hw) != tuple(projection.image_hw):
+        raise ValueError(f"{path}: the image is {image_hw[0]}x{image_hw[1]} but {projection.source} is for "
+                         f"{projection.image_hw[0]}x{projection.image_hw[1]} (a crop? give the frame's own calibration)")
+    return point_cloud_depth(path, projection, size)
+
+
+def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Path | None]], out: Path,
+                         projection: LidarProjection | None = None) -> dict[str, np.ndarray | None]:
+    """Read every input (image, sparse depth or point cloud, K) and check that they agree and that --out is
+    writable, so that a bad file stops --predict before anything is written: InputError naming the file.
+    Returns {stem: its 3 x 3 K (--intrinsics, else the point clouds' calibration; None without either)}."""
+    from dataloaders.depth_io import read_rgb
     from PIL import Image
     Ks = {}
     for stem, rgb_path, sparse_path in pairs:
@@ -207,14 +250,18 @@ def check_predict_inputs(args: Namespace, pairs: list[tuple[str, Path | None, Pa
         except (ValueError, OSError) as exc:  # the readers name the file
             raise InputError(f"--rgb: {exc}") from None
         try:
-            sparse = read_depth_png(sparse_path) if sparse_path is not None else None
+            sparse = read_sparse(sparse_path, projection, rgb.shape[:2] if rgb is not None else None) \
+                if sparse_path is not None else None
         except (ValueError, OSError) as exc:
             raise InputError(f"--sparse: {exc}") from None
         if rgb is not None and sparse is not None and rgb.shape[:2] != sparse.shape:
             raise InputError(f"{rgb_path} is {rgb.shape[0]}x{rgb.shape[1]} but {sparse_path} is "
                              f"{sparse.shape[0]}x{sparse.shape[1]} (HxW): they must match")
-        Ks[stem] = None if args.intrinsics is None else read_predict_intrinsics(
-            args.intrinsics, stem, args.camera, rgb_path or sparse_path, (rgb if rgb is not None else sparse).shape[:2])
+        if args.intrinsics is not None:
+            Ks[stem] = read_predict_intrinsics(args.intrinsics, stem, args.camera, rgb_path or sparse_path,
+                                               (rgb if rgb is not None else sparse).shape[:2])
+        else:
+            Ks[stem] = projection.K if projection is not None and is_point_cloud(sparse_path) else None
         if sparse is not None and not (sparse > 0).any():
             guess = ("the depth there is the network's guess without any measurement" if args.method == "network"
                      else f"--method {args.method} leaves its depth 0 (nothing to fill from)")
@@ -235,7 +282,7 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     --sparse (--method nearest / ip_basic: no checkpoint; --rgb only colours the point cloud). ``argv``: the
     command line, to refuse the options that --predict would ignore (a network option that disagrees with the
     checkpoint, training and data options; with a classical fill, every network option)."""
-    from dataloaders.depth_io import read_depth_png, read_rgb
+    from dataloaders.depth_io import read_rgb
     explicit = options.explicit_options(argv)
     ignored = ignored_by_predict(explicit, args.method)
     if ignored:
@@ -269,14 +316,18 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     if args.zero_above_lidar and any(sparse_path is None for _, _, sparse_path in pairs):
         raise InputError("--zero-above-lidar zeroes the rows above the topmost LiDAR row: give --sparse")
     out = Path(args.out)
-    Ks = check_predict_inputs(args, pairs, out)  # every input before the first output
+    projection = predict_projection(args, pairs)
+    Ks = check_predict_inputs(args, pairs, out, projection)  # every input before the first output
     print(described, flush=True)
-    if args.intrinsics is None:
+    if projection is not None:
+        print(f"point clouds projected with {projection.source}", flush=True)
+    if all(K is None for K in Ks.values()):
         print("no --intrinsics: writing the depth PNGs only, no .ply point clouds (for those give a 9-number K "
               "file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
     for stem, rgb_path, sparse_path in pairs:
         rgb = read_rgb(rgb_path) if rgb_path is not None else None
-        sparse = read_depth_png(sparse_path) if sparse_path is not None else None
+        sparse = read_sparse(sparse_path, projection, rgb.shape[:2] if rgb is not None else None) \
+            if sparse_path is not None else None
         K = Ks[stem]
         depth = complete(rgb, sparse)
         written = [str(out / f"{stem}_depth.png"), f"{stem}_depth_color.png"]
