@@ -360,7 +360,8 @@ class DepthCompletionNet(nn.Module):
                 raise ValueError(f"batch[{key!r}] must have {KEY_CHANNELS[key]} channel(s), got shape {tuple(x.shape)}")
             inputs[key] = x
         shapes = {key: (x.shape[0],) + tuple(x.shape[2:]) for key, x in inputs.items()}
-        if len(set(shapes.values())) > 1:
+        first = next(iter(shapes.values()))
+        if any(shape != first for shape in shapes.values()):  # not a set: symbolic sizes (torch.export) do not hash
             raise ValueError(f"batch tensors disagree in N, H, W: {shapes}")
         return inputs
 
@@ -370,10 +371,11 @@ class DepthCompletionNet(nn.Module):
         Depth is zero-padded (0 = no measurement); images replicate their border.
         """
         height, width = x.shape[-2:]
-        pad_h = -height % self.total_stride
-        pad_w = -width % self.total_stride
-        if pad_h == 0 and pad_w == 0:
-            return x
+        stride = self.total_stride  # the padded size written as stride x k, a form symbolic sizes can divide
+        pad_h = (height + stride - 1) // stride * stride - height
+        pad_w = (width + stride - 1) // stride * stride - width
+        # No early return for a zero pad: with symbolic sizes (torch.export) the test would fix the
+        # exported program to sizes that are, or are not, multiples of the stride.
         mode = "constant" if key == "d" else "replicate"
         return F.pad(x, (0, pad_w, 0, pad_h), mode=mode)
 
@@ -439,7 +441,9 @@ class DepthCompletionNet(nn.Module):
         # the paper's network, and bf16's 8 significant bits would round it to 20-40 cm steps beyond 25 m.
         with torch.autocast(x.device.type, enabled=False):
             y = self.convtf(x.to(self.convtf[0].weight.dtype))
-        return y[:, :, :height, :width]
+        # Cropped back by a negative pad rather than a slice: a new dense tensor, so that torch.export need not
+        # decide whether the slice of the padded size is contiguous (which would fix the exported sizes).
+        return F.pad(y, (0, width - y.shape[-1], 0, height - y.shape[-2]))
 
     def scale_output(self, raw: torch.Tensor, scaffold: torch.Tensor | None = None,
                      candidates: torch.Tensor | None = None) -> torch.Tensor:

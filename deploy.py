@@ -1,0 +1,89 @@
+"""A checkpoint as one self-contained module for deployment: ``forward(rgb, sparse) -> depth`` with the scaffold
+fill inside (a torch implementation of the nearest / IP-Basic fill, ``baselines.torch_fill``), so that the
+exported program (``torch.export``, ONNX) needs neither OpenCV nor this repository.
+
+Signature, the same for every checkpoint:
+    rgb:    N x 3 x H x W float32, 0..255 (accepted and ignored by a depth-only network)
+    sparse: N x 1 x H x W float32, metres, 0 = no point
+    return: N x 1 x H x W float32, metres
+Any H, W the network accepts (it pads to its stride internally and crops back).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from model import DepthCompletionNet
+from scaffold import finite_depth, keep_lidar_depths
+
+# ITU-R 601 luma, as dataloaders.transforms.GREY_WEIGHTS (the "g" input of gd networks)
+GREY_WEIGHTS = (0.299, 0.587, 0.114)
+
+
+def torch_scaffold_fill(sparse: torch.Tensor, kind: str) -> torch.Tensor:
+    """N x 1 x H x W metres -> the fill of ``kind`` ("nearest" / "ipbasic"), N x 1 x H x W float32 metres."""
+    from baselines import torch_fill
+    if kind == "nearest":
+        return torch_fill.nearest_fill(sparse)
+    if kind == "ipbasic":
+        return torch_fill.ip_basic_fill(sparse)
+    raise ValueError(f"no torch fill for scaffold {kind!r}")
+
+
+class DeployedNet(torch.nn.Module):
+    """``net`` (eval mode) with its scaffold computed in torch; ``keep_lidar``: the LiDAR's own depth at its
+    pixels (``scaffold.keep_lidar_depths``, as ``--keep-lidar``)."""
+
+    def __init__(self, net: DepthCompletionNet, keep_lidar: bool = False):
+        super().__init__()
+        self.net = net.eval()
+        self.keep_lidar = bool(keep_lidar)
+        self.register_buffer("grey_weights", torch.tensor(GREY_WEIGHTS).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        batch = {}
+        if "d" in net.modality:
+            batch["d"] = sparse
+        if net.modality.startswith("rgb"):
+            batch["rgb"] = rgb
+        elif net.modality.startswith("g"):
+            batch["g"] = (rgb * self.grey_weights).sum(dim=1, keepdim=True)
+        scaffold = None
+        if net.scaffold != "none":
+            scaffold = torch_scaffold_fill(finite_depth(sparse.float()), net.scaffold)
+        candidates = net.candidates(batch, scaffold)
+        depth = net.scale_output(net.raw_output(batch, scaffold, candidates), scaffold, candidates).float()
+        if self.keep_lidar:
+            depth = keep_lidar_depths(depth, sparse.float())
+        return depth
+
+
+def load_deployed(checkpoint: str | Path, keep_lidar: bool = False) -> DeployedNet:
+    """The deployable module of a checkpoint, on the CPU, in eval mode."""
+    import wiring
+    net, _ = wiring.load_model(Path(checkpoint), torch.device("cpu"))
+    if keep_lidar and "d" not in net.modality:
+        raise ValueError(f"{checkpoint}: --keep-lidar needs a network that takes the LiDAR (input {net.modality!r})")
+    return DeployedNet(net, keep_lidar).eval()
+
+
+def example_inputs(height: int = 75, width: int = 123) -> tuple[torch.Tensor, torch.Tensor]:
+    """An (rgb, sparse) pair to trace with: a size that is not a multiple of the network's stride, so that the
+    exported program takes the general path (padding), and scan lines every 4th row."""
+    generator = torch.Generator().manual_seed(0)
+    rgb = torch.rand(1, 3, height, width, generator=generator) * 255
+    sparse = torch.zeros(1, 1, height, width)
+    sparse[:, :, height // 3::4, ::3] = 5 + 30 * torch.rand(1, 1, len(range(height // 3, height, 4)),
+                                                             len(range(0, width, 3)), generator=generator)
+    return rgb, sparse
+
+
+def export_program(module: DeployedNet, example: tuple[torch.Tensor, torch.Tensor] | None = None):
+    """``torch.export`` of ``module`` with dynamic batch, height and width."""
+    from torch.export import Dim, export
+    example = example_inputs() if example is None else example
+    dims = {0: Dim.DYNAMIC, 2: Dim.DYNAMIC, 3: Dim.DYNAMIC}
+    with torch.no_grad():
+        return export(module, example, dynamic_shapes={"rgb": dims, "sparse": dims})
