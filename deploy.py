@@ -14,20 +14,18 @@ from pathlib import Path
 
 import torch
 
+from dataloaders.transforms import GREY_WEIGHTS
 from model import DepthCompletionNet
 from scaffold import finite_depth, keep_lidar_depths
-
-# ITU-R 601 luma, as dataloaders.transforms.GREY_WEIGHTS (the "g" input of gd networks)
-GREY_WEIGHTS = (0.299, 0.587, 0.114)
 
 
 def torch_scaffold_fill(sparse: torch.Tensor, kind: str) -> torch.Tensor:
     """N x 1 x H x W metres -> the fill of ``kind`` ("nearest" / "ipbasic"), N x 1 x H x W float32 metres."""
     from baselines import torch_fill
     if kind == "nearest":
-        return torch_fill.nearest_fill(sparse)
+        return torch_fill.nearest_fill_torch(sparse)
     if kind == "ipbasic":
-        return torch_fill.ip_basic_fill(sparse)
+        return torch_fill.ip_basic_fill_torch(sparse)
     raise ValueError(f"no torch fill for scaffold {kind!r}")
 
 
@@ -39,7 +37,7 @@ class DeployedNet(torch.nn.Module):
         super().__init__()
         self.net = net.eval()
         self.keep_lidar = bool(keep_lidar)
-        self.register_buffer("grey_weights", torch.tensor(GREY_WEIGHTS).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("grey_weights", torch.from_numpy(GREY_WEIGHTS.copy()).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
         net = self.net
@@ -69,14 +67,15 @@ def load_deployed(checkpoint: str | Path, keep_lidar: bool = False) -> DeployedN
     return DeployedNet(net, keep_lidar).eval()
 
 
-def example_inputs(height: int = 75, width: int = 123) -> tuple[torch.Tensor, torch.Tensor]:
-    """An (rgb, sparse) pair to trace with: a size that is not a multiple of the network's stride, so that the
-    exported program takes the general path (padding), and scan lines every 4th row."""
+def example_inputs(height: int = 75, width: int = 123, n_batch: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+    """An (rgb, sparse) pair to trace with: a batch of 2 and a size that is not a multiple of the network's
+    stride (export specialises a size of 1, or one the padding leaves unchanged), scan lines every 4th row."""
     generator = torch.Generator().manual_seed(0)
-    rgb = torch.rand(1, 3, height, width, generator=generator) * 255
-    sparse = torch.zeros(1, 1, height, width)
-    sparse[:, :, height // 3::4, ::3] = 5 + 30 * torch.rand(1, 1, len(range(height // 3, height, 4)),
-                                                             len(range(0, width, 3)), generator=generator)
+    rgb = torch.rand(n_batch, 3, height, width, generator=generator) * 255
+    depth = 5 + 30 * torch.rand(n_batch, 1, height, width, generator=generator)
+    rows = (torch.arange(height) >= height // 3) & (torch.arange(height) % 4 == 0)
+    columns = torch.arange(width) % 3 == 0
+    sparse = torch.where(rows[:, None] & columns[None, :], depth, torch.zeros_like(depth))
     return rgb, sparse
 
 

@@ -164,6 +164,14 @@ def format_table(results: dict[str, Any]) -> str:
                          f"(medians; means {row['data_per_step']['mean_s']:.3f} / {row['compute_per_step']['mean_s']:.3f} s)")
     if "poses" in results:
         lines += ["", f"poses ({results['poses'].get('drive', '')}):"] + _pose_lines(results["poses"])
+    if "deploy" in results:
+        lines += ["", f"deploy (ms per {results['deploy']['size']} frame, batch 1; x = speed-up over eager):"]
+        for name, by_threads in results["deploy"]["checkpoints"].items():
+            for n_threads, row in by_threads.items():
+                cases = ", ".join(f"{case} {value['ms']:.0f} ms ({value['vs_eager']:.2f}x)"
+                                  for case, value in row.items() if isinstance(value, dict))
+                lines.append(f"  {name}, {n_threads} thread(s): {cases}; OpenCV fill "
+                             f"{row['fill_share_of_eager']:.0%} of eager")
     if results.get("targets"):
         lines += ["", "targets:"]
         lines += [f"  {'MET ' if t['met'] else 'MISS'} {t['target']:<28} {t['value']:.3g} ({t.get('direction', '>=')} "

@@ -30,6 +30,10 @@ Sections (``--sections``, comma separated; default ``model,levers,data``):
           without them and with a warm per-pair cache; the estimated time to precompute the KITTI
           train split (85,898 frames x 6 nearby frames) on 16 cores; SIFT vs ORB against OXTS
           (``--oxts-data``).
+  deploy  (not in the default sections) each shipped checkpoint as a user runs it, ms per frame at 1 and 2
+          threads (or ``--threads``): main.py --predict's eager path (OpenCV fill + network) and the fill's
+          share of it, the deployable module with its torch fill, its torch.export program, and ONNX Runtime
+          (when requirements-export.txt is installed); on a real 352 x 1216 frame where ../shared has one.
 
 Each timed network case runs in a fresh subprocess (unless ``--no-isolate``), so the peak memory
 (VmHWM on the CPU, ``torch.cuda.max_memory_allocated`` on CUDA), torch.compile caches and backend
@@ -64,6 +68,7 @@ import torch  # noqa: E402
 
 from benchmarks.common import AMP_DTYPES, RESULT_PREFIX, machine_info  # noqa: E402
 from benchmarks.data import data_section, ensure_data_root, poses_section  # noqa: E402
+from benchmarks.deploy import deploy_section  # noqa: E402
 from benchmarks.levers import levers_section, selected_levers  # noqa: E402
 from benchmarks.network import count_flops, model_section  # noqa: E402
 from benchmarks.peak import measure_peaks  # noqa: E402
@@ -72,7 +77,7 @@ from benchmarks.runner import CaseRunner, run_worker  # noqa: E402
 from benchmarks.train import train_section  # noqa: E402
 from model import required_keys  # noqa: E402
 
-SECTIONS = ("model", "levers", "data", "train", "poses")
+SECTIONS = ("model", "levers", "data", "train", "poses", "deploy")
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 DEFAULT_SECTIONS = ("model", "levers", "data")
 
@@ -231,6 +236,9 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None]) -> dict[
         log("poses section:")
         with tempfile.TemporaryDirectory(prefix="s2d_benchmark_poses_") as scratch:
             results["poses"] = poses_section(args, Path(scratch), log)
+    if "deploy" in args.sections:
+        log("deploy section:")
+        results["deploy"] = deploy_section(args, log)
     results["machine"]["load_avg_1_5_15min_end"] = list(os.getloadavg())
     results["targets"] = evaluate_targets(results, (args.height, args.width))
     return results
