@@ -16,17 +16,7 @@ import torch
 
 from dataloaders.transforms import GREY_WEIGHTS
 from model import DepthCompletionNet
-from scaffold import finite_depth, keep_lidar_depths
-
-
-def torch_scaffold_fill(sparse: torch.Tensor, kind: str) -> torch.Tensor:
-    """N x 1 x H x W metres -> the fill of ``kind`` ("nearest" / "ipbasic"), N x 1 x H x W float32 metres."""
-    from baselines import torch_fill
-    if kind == "nearest":
-        return torch_fill.nearest_fill_torch(sparse)
-    if kind == "ipbasic":
-        return torch_fill.ip_basic_fill_torch(sparse)
-    raise ValueError(f"no torch fill for scaffold {kind!r}")
+from scaffold import keep_lidar_depths, scaffold_fill
 
 
 class DeployedNet(torch.nn.Module):
@@ -50,7 +40,7 @@ class DeployedNet(torch.nn.Module):
             batch["g"] = (rgb * self.grey_weights).sum(dim=1, keepdim=True)
         scaffold = None
         if net.scaffold != "none":
-            scaffold = torch_scaffold_fill(finite_depth(sparse.float()), net.scaffold)
+            scaffold = scaffold_fill(sparse, net.scaffold, backend="torch")
         candidates = net.candidates(batch, scaffold)
         depth = net.scale_output(net.raw_output(batch, scaffold, candidates), scaffold, candidates).float()
         if self.keep_lidar:

@@ -12,7 +12,8 @@ correction near and far, the output stays positive, and a change of scene scale 
 world vs a real drive) leaves ``r`` unchanged; an additive residual in metres would have to learn
 a different output range for every depth.
 
-The fill runs on the CPU (OpenCV) under ``no_grad``; the scaffold is a function of the input alone,
+The fill runs under ``no_grad``, with OpenCV on the CPU or in torch on an accelerator (``scaffold_fill``); the
+scaffold is a function of the input alone,
 so training with ``--drop-input-points`` builds it from the points kept, as at test time.
 """
 from __future__ import annotations
@@ -33,18 +34,34 @@ def fill_numpy(depth: np.ndarray, kind: str) -> np.ndarray:
     raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
 
 
-def scaffold_fill(sparse, kind: str):
+FILL_BACKENDS = ("auto", "opencv", "torch")
+
+
+def scaffold_fill(sparse, kind: str, backend: str = "auto"):
     """Scaffold of a batch.
 
     Args:
         sparse: N x 1 x H x W sparse depth, metres (0 = no point), any device and float dtype.
         kind: "nearest" or "ipbasic" (``baselines``: nearest-neighbour fill, IP-Basic fast with
             extrapolation to the top and Gaussian blur).
+        backend: "opencv" (``baselines.nearest`` / ``baselines.ip_basic`` on the CPU, image by image: every
+            figure of this project), "torch" (``baselines.torch_fill``: batched, on ``sparse``'s device, traceable
+            by torch.export; equal to OpenCV's within 1 cm on >= 99.9 % of the pixels of real frames), or "auto":
+            torch on an accelerator (no copy to the host and back, no graph break under torch.compile), OpenCV on
+            the CPU.
     Returns:
         N x 1 x H x W float32 metres on ``sparse``'s device; 0 where nothing could be filled
         (an image without any point).
     """
     import torch  # options.py reads SCAFFOLDS without importing torch
+    if backend not in FILL_BACKENDS:
+        raise ValueError(f"backend must be one of {FILL_BACKENDS}, got {backend!r}")
+    if backend == "torch" or (backend == "auto" and sparse.device.type != "cpu"):
+        from baselines import torch_fill
+        fill = {"nearest": torch_fill.nearest_fill_torch, "ipbasic": torch_fill.ip_basic_fill_torch}.get(kind)
+        if fill is None:
+            raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
+        return fill(finite_depth(sparse.detach().float()))
     depth = sparse.detach().float().cpu().numpy()
     filled = np.stack([fill_numpy(np.nan_to_num(image[0], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0), kind)[None]
                        for image in depth])

@@ -43,7 +43,8 @@ table of square maxima (16 look-ups), with the boxes clipped to the image coveri
 width answered from per-column / per-row maxima.
 
 Inputs: metres, values <= 0 (or NaN) are missing (the numpy versions reject negative and non-finite input
-instead). Sizes: H, W >= 1 and H + W <= 7000 (int32 fixed-point costs); checked in eager mode.
+instead). Sizes: H, W >= 1 and H + W <= 7000 (int32 fixed-point costs): checked in eager mode, asserted
+at run time by an exported program.
 """
 from __future__ import annotations
 
@@ -85,6 +86,8 @@ def _check_input(sparse: torch.Tensor, name: str = "sparse") -> None:
             raise ValueError(f"{name}: empty image, shape {tuple(sparse.shape)}")
         if height + width > MAX_SIZE_SUM:
             raise ValueError(f"{name}: H + W = {height + width} exceeds {MAX_SIZE_SUM} (int32 path costs)")
+    else:  # an exported program asserts it at run time
+        torch._check(height + width <= MAX_SIZE_SUM, lambda: f"{name}: H + W exceeds {MAX_SIZE_SUM}")
 
 
 def _is_concrete(*sizes) -> bool:
@@ -99,16 +102,28 @@ def _row_ramp(x: torch.Tensor, weight: int) -> torch.Tensor:
     return (torch.arange(x.shape[-2], device=x.device, dtype=x.dtype) * weight).reshape(-1, 1)
 
 
+def _cummin_last(x: torch.Tensor) -> torch.Tensor:
+    """Cumulative minimum along the last dimension. ONNX has no CumMin: under ``torch.onnx.export`` it is a
+    doubling scan (Hillis-Steele: the minimum with a copy shifted by 1, 2, 4, ... entries; 14 steps cover the
+    sheared rows of any image within ``MAX_SIZE_SUM``), equal to ``torch.cummin`` on integers, and elsewhere ``torch.cummin``."""
+    if not torch.onnx.is_in_onnx_export():
+        return torch.cummin(x, dim=-1).values
+    length = x.shape[-1]
+    for shift in (1 << k for k in range((2 * MAX_SIZE_SUM).bit_length())):  # sheared rows: < 2 (H + W)
+        x = torch.minimum(x, F.pad(x, (shift, 0), value=_BIG)[..., :length])
+    return x
+
+
 def _scan_rows(x: torch.Tensor, weight: int) -> torch.Tensor:
     """Ray (0, +1): out[i, j] = min over k >= 0 of x[i, j - k] + k * weight. x: B x H x W int32."""
     ramp = torch.arange(x.shape[-1], device=x.device, dtype=x.dtype) * weight
-    return torch.cummin(x - ramp, dim=-1).values + ramp
+    return _cummin_last(x - ramp) + ramp
 
 
 def _scan_columns(x: torch.Tensor, weight: int) -> torch.Tensor:
     """Ray (+1, 0): down each column (cummin is fast along the last dimension only)."""
     ramp = _row_ramp(x, weight)
-    scanned = torch.cummin((x - ramp).transpose(-1, -2).contiguous(), dim=-1).values
+    scanned = _cummin_last((x - ramp).transpose(-1, -2).contiguous())
     return scanned.transpose(-1, -2).contiguous() + ramp
 
 
@@ -124,7 +139,7 @@ def _scan_down_left(x: torch.Tensor, step: int, weight: int) -> torch.Tensor:
     ramp = _row_ramp(x, weight)
     flat = F.pad(x - ramp, (0, step * length), value=_BIG).reshape(batch, length * padded)
     sheared = flat[:, : length * (padded - step)].reshape(batch, length, padded - step)
-    scanned = torch.cummin(sheared.transpose(-1, -2).contiguous(), dim=-1).values.transpose(-1, -2)
+    scanned = _cummin_last(sheared.transpose(-1, -2).contiguous()).transpose(-1, -2)
     flat = F.pad(scanned.reshape(batch, length * (padded - step)), (0, step * length), value=_BIG)
     return flat.reshape(batch, length, padded)[:, :, :width] + ramp
 
@@ -190,7 +205,7 @@ def _neighbour_views(x: torch.Tensor, fill: int):
 
 def _pointer_jumps(height, width) -> int:
     if _is_concrete(height, width):
-        return max(1, (height + width + 2 - 1).bit_length())
+        return (height + width + 1).bit_length()  # 2**jumps > H + W + 1 >= the longest chain
     return _JUMPS_SYMBOLIC
 
 
@@ -332,10 +347,18 @@ def _selection_network(n: int, ranks: tuple[int, ...]) -> tuple[list[tuple[str, 
 
 
 def _run_network(inputs: list[torch.Tensor], network) -> list[torch.Tensor]:
+    """Apply ``_selection_network``'s operations to tensors, dropping each one after its last use."""
     ops, outputs = network
-    nodes = list(inputs)
-    for kind, a, b in ops:
+    last_use = {}
+    for t, (_, a, b) in enumerate(ops):
+        last_use[a] = last_use[b] = t
+    last_use.update({node: len(ops) for node in outputs})
+    nodes: list[torch.Tensor | None] = list(inputs)
+    for t, (kind, a, b) in enumerate(ops):
         nodes.append((torch.minimum if kind == "min" else torch.maximum)(nodes[a], nodes[b]))
+        for node in (a, b):
+            if last_use[node] == t:
+                nodes[node] = None
     return [nodes[o] for o in outputs]
 
 
@@ -403,17 +426,22 @@ def _floor_log2(n: torch.Tensor) -> torch.Tensor:
     return torch.floor(torch.log2(n.to(torch.float32) + 0.5)).to(n.dtype)
 
 
+def _power_of_two(level: torch.Tensor) -> torch.Tensor:
+    """2 ** level of an int tensor (``pow``, not a shift: ONNX has no left shift of integers)."""
+    return torch.pow(torch.full_like(level, 2), level)
+
+
 def _range_max_1d(table: torch.Tensor, start: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
-    """Max of [start, start + length) from a 1-D sparse table ``table``: levels x B x L, per-row queries
-    ``start`` / ``length`` of shape B x Q (length >= 1)."""
+    """Max of [start, start + length) from a 1-D sparse table ``table`` (levels x B x L), for int32
+    queries ``start`` / ``length`` (>= 1) of shape B x H x W."""
     _, batch, size = table.shape
     level = _floor_log2(length)
-    span = torch.ones_like(level) << level
-    base = (level * batch + torch.arange(batch, device=table.device).reshape(-1, 1)) * size
+    batch_index = torch.arange(batch, device=table.device, dtype=torch.int32).reshape(-1, 1, 1)
+    first = (level * batch + batch_index) * size + start
+    last = first + length - _power_of_two(level)
     flat = table.reshape(-1)
-    first = flat.index_select(0, (base + start).reshape(-1)).reshape(start.shape)
-    last = flat.index_select(0, (base + start + length - span).reshape(-1)).reshape(start.shape)
-    return torch.maximum(first, last)
+    return torch.maximum(flat.index_select(0, first.reshape(-1)), flat.index_select(0, last.reshape(-1))
+                         ).reshape(start.shape)
 
 
 def _sparse_table_1d(x: torch.Tensor, levels: int) -> torch.Tensor:
@@ -424,58 +452,67 @@ def _sparse_table_1d(x: torch.Tensor, levels: int) -> torch.Tensor:
     return torch.stack(tables)
 
 
+def _square_table(x: torch.Tensor, levels: int) -> torch.Tensor:
+    """Flattened levels x B x H x W: level m holds the max of [i, i + 2**m) x [j, j + 2**m) (clipped)."""
+    squares = [x]
+    for m in range(1, levels):
+        half = 2 ** (m - 1)
+        grown = torch.maximum(squares[-1], _shift_along(squares[-1], half, -2, 0.0))
+        squares.append(torch.maximum(grown, _shift_along(grown, half, -1, 0.0)))
+    return torch.stack(squares).reshape(-1)
+
+
+def _cover_starts(start: torch.Tensor, length: torch.Tensor, side: torch.Tensor) -> list[torch.Tensor]:
+    """4 starts of segments of length ``side`` covering [start, start + length), side <= length < 4 side."""
+    room = length - side
+    return [start, start + room // 3, start + room * 2 // 3, start + room]
+
+
 def _fill_remaining_holes(inv: torch.Tensor) -> torch.Tensor:
     """``fill_empty(inv, 31)`` followed by ``fill_holes_repeatedly(inv, 31, below_top_only=False)``.
 
     Closed form (module docstring): a hole at Chebyshev distance d from the filled pixels takes the
     maximum of ``inv`` over the box of radius R = 15 ceil(d / 15) around it, clipped to the image.
-    inv: B x H x W float32 >= 0, 0 = hole.
+    inv: B x H x W float32 >= 0, 0 = hole. Returns B x H x W float32.
     """
     batch, height, width = inv.shape
     device = inv.device
     filled = inv > 0
-    distance = _chessboard_distance(filled).clamp(max=2**24)
-    radius = (distance + (FILL_RADIUS - 1)) // FILL_RADIUS * FILL_RADIUS
+    radius = (_chessboard_distance(filled).clamp(max=2**24) + (FILL_RADIUS - 1)) // FILL_RADIUS * FILL_RADIUS
     rows = torch.arange(height, device=device, dtype=torch.int32).reshape(1, -1, 1)
     cols = torch.arange(width, device=device, dtype=torch.int32).reshape(1, 1, -1)
-    top, bottom = torch.clamp(rows - radius, min=0), torch.clamp(rows + radius, max=height - 1)
-    left, right = torch.clamp(cols - radius, min=0), torch.clamp(cols + radius, max=width - 1)
-    box_height, box_width = bottom - top + 1, right - left + 1
-    full_height, full_width = box_height == height, box_width == width
+    top, left = torch.clamp(rows - radius, min=0), torch.clamp(cols - radius, min=0)
+    box_height = torch.clamp(rows + radius, max=height - 1) - top + 1
+    box_width = torch.clamp(cols + radius, max=width - 1) - left + 1
+    del radius
     concrete = _is_concrete(height, width)
     levels = max(height, width).bit_length() if concrete else _LEVELS_SYMBOLIC  # 2**levels > H, W
-    square_levels = min(height, width).bit_length() if concrete else _LEVELS_SYMBOLIC
-
-    # Boxes narrower than the image both ways: each side is >= R + 1 and <= 2 R + 1, so 4 x 4 squares of
-    # the largest power-of-two side 2**m <= the shorter side cover the box.
-    squares = [inv]
-    for m in range(1, square_levels):
-        half = 2 ** (m - 1)
-        grown = torch.maximum(squares[-1], _shift_along(squares[-1], half, -2, 0.0))
-        squares.append(torch.maximum(grown, _shift_along(grown, half, -1, 0.0)))
-    table = torch.stack(squares).reshape(-1)
-    level = _floor_log2(torch.minimum(box_height, box_width))
-    side = torch.ones_like(level) << level
-    base = (level * batch + torch.arange(batch, device=device, dtype=torch.int32).reshape(-1, 1, 1)) * height
-    rows_left, cols_left = box_height - side, box_width - side  # >= 0; <= 3 * side - 1
-    row_steps = (torch.zeros_like(rows_left), rows_left // 3, rows_left * 2 // 3, rows_left)
-    col_steps = (torch.zeros_like(cols_left), cols_left // 3, cols_left * 2 // 3, cols_left)
-    row_bases = [(base + top + step) * width for step in row_steps]
-    cols = [left + step for step in col_steps]
-    box = torch.zeros_like(inv)
-    for row_base in row_bases:
-        for col in cols:
-            box = torch.maximum(box, table.index_select(0, (row_base + col).reshape(-1)).reshape(inv.shape))
 
     # Boxes spanning the whole height (width): maxima of the columns (rows) over a range.
-    column_max = _sparse_table_1d(inv.amax(dim=-2), levels)  # levels x B x W
-    row_max = _sparse_table_1d(inv.amax(dim=-1), levels)     # levels x B x H
-    over_columns = _range_max_1d(column_max, left.expand(batch, height, width).reshape(batch, -1),
-                                 box_width.expand(batch, height, width).reshape(batch, -1))
-    over_rows = _range_max_1d(row_max, top.expand(batch, height, width).reshape(batch, -1),
-                              box_height.expand(batch, height, width).reshape(batch, -1))
-    box = torch.where(full_height, over_columns.reshape(inv.shape), box)
-    box = torch.where(full_width & ~full_height, over_rows.reshape(inv.shape), box)
+    full_height, full_width = box_height == height, box_width == width
+    box = torch.where(full_height,
+                      _range_max_1d(_sparse_table_1d(inv.amax(dim=-2), levels), left.expand_as(inv),
+                                    box_width.expand_as(inv)),
+                      _range_max_1d(_sparse_table_1d(inv.amax(dim=-1), levels), top.expand_as(inv),
+                                    box_height.expand_as(inv)))
+    spans_image = full_height | full_width
+    del full_height, full_width
+
+    # Other boxes: each side is >= R + 1 and <= 2 R + 1, so 4 x 4 squares of the largest power-of-two side
+    # 2**m <= the shorter side cover the box.
+    table = _square_table(inv, min(height, width).bit_length() if concrete else _LEVELS_SYMBOLIC)
+    level = _floor_log2(torch.minimum(box_height, box_width))
+    side = _power_of_two(level)
+    batch_index = torch.arange(batch, device=device, dtype=torch.int32).reshape(-1, 1, 1)
+    base = (level * batch + batch_index) * height
+    del level
+    row_bases = [(base + row) * width for row in _cover_starts(top, box_height, side)]
+    del base, top, box_height
+    squares = torch.zeros_like(inv)
+    for col in _cover_starts(left, box_width, side):
+        for row_base in row_bases:
+            squares = torch.maximum(squares, table.index_select(0, (row_base + col).reshape(-1)).reshape(inv.shape))
+    box = torch.where(spans_image, box, squares)
     return torch.where(filled, inv, box)
 
 
@@ -504,6 +541,7 @@ def ip_basic_fill_torch(sparse: torch.Tensor, *, max_depth: float = MAX_DEPTH) -
     filled = inv > 0
     window_filled = _box_min(filled.to(torch.float32), 2) > 0
     inv = torch.where(window_filled, _median_5x5(inv), inv)
+    filled = inv > 0
     weight_in = filled.to(torch.float32)
     numerator, weight = _gaussian_5x5(inv * weight_in), _gaussian_5x5(weight_in)
     inv = torch.where(filled, numerator / torch.clamp(weight, min=1e-12), 0.0)

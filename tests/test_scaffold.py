@@ -269,3 +269,17 @@ def test_keep_lidar_in_evaluate_and_predict(tiny_root, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main.main(["--keep-lidar", "--data-folder", str(tiny_root)])
     assert exit_info.value.code == 2 and "--keep-lidar needs --evaluate" in capsys.readouterr().err
+
+
+def test_the_fill_backends_agree_and_auto_is_opencv_on_the_cpu():
+    """On an accelerator the scaffold is filled in torch (no host round trip); on the CPU, OpenCV as measured."""
+    from scaffold import fill_numpy
+    generator = torch.Generator().manual_seed(3)
+    sparse = torch.zeros(2, 1, 40, 60)
+    sparse[:, :, 10::3, ::4] = torch.rand(2, 1, 10, 15, generator=generator) * 30 + 2
+    for kind in ("nearest", "ipbasic"):
+        auto = scaffold_fill(sparse, kind)
+        assert torch.equal(auto[1, 0], torch.from_numpy(fill_numpy(sparse[1, 0].numpy(), kind)))
+        assert (scaffold_fill(sparse, kind, backend="torch") - auto).abs().max() < 1e-3
+    with pytest.raises(ValueError, match="backend must be one of"):
+        scaffold_fill(sparse, "nearest", backend="cuda")
