@@ -410,9 +410,21 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 
 def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
     """Write ``state`` (tensors and plain data only) atomically with torch.save."""
-    payload = dict(state)
+    payload = _on_cpu(dict(state))
     payload["format"] = CHECKPOINT_FORMAT
     return atomic_write(path, lambda handle: torch.save(payload, handle))
+
+
+def _on_cpu(value: Any) -> Any:
+    """``value`` with every tensor moved to the CPU (a checkpoint of a CUDA run loads anywhere with a plain
+    ``torch.load(path, weights_only=True)``)."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, Mapping):
+        return {key: _on_cpu(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_on_cpu(item) for item in value)
+    return value
 
 
 def checkpoint_file_problem(path: str | os.PathLike) -> str | None:
@@ -491,7 +503,11 @@ def init_distributed(force_cpu: bool, timeout_min: float = 60.0) -> DistContext:
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = torch.cuda.is_available() and not force_cpu
     if use_cuda:
-        device = torch.device("cuda", local_rank % torch.cuda.device_count())
+        n_local, n_gpus = int(os.environ.get("LOCAL_WORLD_SIZE", "1")), torch.cuda.device_count()
+        if n_local > n_gpus:  # two ranks on one GPU: NCCL refuses them at the first collective
+            raise ValueError(f"torchrun started {n_local} processes on this machine but it has {n_gpus} GPU(s): "
+                             f"use --nproc_per_node={n_gpus} (one process per GPU; -b is per process), or --cpu")
+        device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)
     else:
         device = torch.device("cpu")

@@ -777,7 +777,10 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         args = options.merge_resumed_args(resume_state.get("args", {}), args, explicit)
         if "model_config" in resume_state:
             check_resume_network(args, explicit, resume_state)
-    ctx = helper.init_distributed(args.cpu, args.dist_timeout)
+    try:
+        ctx = helper.init_distributed(args.cpu, args.dist_timeout)
+    except ValueError as exc:  # more local processes than GPUs
+        raise InputError(str(exc)) from None
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     trainer = None
     try:

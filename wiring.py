@@ -46,8 +46,8 @@ def amp_settings(choice: str | None, device: torch.device) -> tuple[torch.dtype 
         if choice == "fp16":
             raise InputError("--amp fp16 needs CUDA; on the CPU use --amp (bf16)")
         return torch.bfloat16, False
-    if choice == "auto":
-        choice = "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    if choice == "auto":  # bf16 only where the GPU has it (is_bf16_supported counts emulation by default)
+        choice = "bf16" if torch.cuda.is_bf16_supported(including_emulation=False) else "fp16"
     return (torch.bfloat16, False) if choice == "bf16" else (torch.float16, True)
 
 

@@ -125,6 +125,8 @@ def test_readme_command_parses(command: Command, capsys):
         pinned = re.search(r"^torch==\S+", (REPO_ROOT / "requirements.txt").read_text(), flags=re.M).group(0)
         assert args[:2] == ["install", pinned] and args[2] == "--index-url", command.text
         assert re.fullmatch(r"https://download\.pytorch\.org/whl/cu\d+", args[3]), command.text
+    elif program == PYTHON and args[:1] == ["-c"]:  # a one-line check, e.g. of the CUDA build
+        compile(args[1], f"README line {command.line}", "exec")
     elif program == PYTHON:
         assert args[:2] == ["-m", "pytest"], command.text
     elif program == "bash":
