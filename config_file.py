@@ -24,19 +24,31 @@ class ConfigError(ValueError):
     """A recipe file that cannot be used: the message names the file (and the key)."""
 
 
-def config_path(argv: list[str]) -> Path | None:
-    """The ``--config FILE`` (or ``--config=FILE``) of ``argv``, or None; ConfigError when given twice."""
+def config_path(argv: list[str], flags: tuple[str, ...] = (CONFIG_FLAG,)) -> Path | None:
+    """The ``--config FILE`` (or ``--config=FILE``) of ``argv``, or None; ConfigError when given twice.
+    ``flags``: the spellings argparse reads as --config (``config_flags``: its unambiguous prefixes too)."""
     found = []
     for i, arg in enumerate(argv):
-        if arg == CONFIG_FLAG:
+        if arg in flags:
             if i + 1 >= len(argv):
                 raise ConfigError("--config: expected one argument (a .toml file)")
             found.append(argv[i + 1])
-        elif arg.startswith(CONFIG_FLAG + "="):
+        elif arg.startswith("--") and "=" in arg and arg.split("=", 1)[0] in flags:
             found.append(arg.split("=", 1)[1])
     if len(found) > 1:
         raise ConfigError(f"--config given {len(found)} times ({', '.join(found)}): give one recipe file")
     return Path(found[0]) if found else None
+
+
+def config_flags(parser: argparse.ArgumentParser) -> tuple[str, ...]:
+    """``--config`` and the prefixes of it that argparse (``allow_abbrev``) reads as --config: ``--conf FILE``
+    must load the recipe too, not only be recorded in args.json as if it had."""
+    others = [flag for action in parser._actions for flag in action.option_strings
+              if flag.startswith("--") and flag != CONFIG_FLAG]
+    if not parser.allow_abbrev:
+        return (CONFIG_FLAG,)
+    return tuple(CONFIG_FLAG[:n] for n in range(3, len(CONFIG_FLAG) + 1)
+                 if not any(other.startswith(CONFIG_FLAG[:n]) for other in others))
 
 
 def file_sha256(path: Path) -> str:
@@ -114,7 +126,7 @@ def expand_config(argv: list[str], parser: argparse.ArgumentParser) -> list[str]
     """``argv`` with its recipe's tokens in front (the ``--config FILE`` itself stays, so that the run records
     it); ``argv`` unchanged without ``--config``. ``parser``: a throwaway main.py parser (its error method is
     replaced)."""
-    path = config_path(argv)
+    path = config_path(argv, config_flags(parser))
     if path is None:
         return list(argv)
     return config_tokens(read_config(path), parser, path) + list(argv)

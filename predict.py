@@ -128,6 +128,7 @@ NETWORK_SPEED = {"amp", "channels_last"}
 def ignored_by_predict(explicit: set[str], method: str = "network") -> list[str]:
     """The options of ``explicit`` that --predict (with ``method``) would not use, sorted."""
     network = options.option_groups()["model / ablation"] | {"input"}
+    explicit = explicit - {"config", "config_sha256"}  # a recipe's own keys are in explicit, checked one by one
     if method != "network":  # a classical fill: no network to set up or speed up
         return sorted(explicit - (PREDICT_USES - NETWORK_SPEED))
     return sorted(explicit - PREDICT_USES - network)

@@ -52,7 +52,11 @@ def _checked(P: np.ndarray, K: np.ndarray, image_hw, source: str) -> LidarProjec
 
 def read_object_calib(path: str | os.PathLike, camera: str = "image_02") -> LidarProjection:
     """A KITTI object-benchmark calibration file: ``P = P_X @ R0_rect @ Tr_velo_to_cam`` of camera ``image_0X``."""
-    calib = read_calib_file(path)
+    try:
+        calib = read_calib_file(path)
+    except UnicodeDecodeError:
+        raise ValueError(f"--calib {path}: not a text calibration file (KITTI object benchmark: P2, R0_rect, "
+                         "Tr_velo_to_cam)") from None
     key = f"P{camera_index(camera)}"
     P_cam = _require(calib, key, 12, path).reshape(3, 4)
     rect = np.eye(4)

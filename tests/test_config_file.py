@@ -85,3 +85,11 @@ def test_a_run_records_the_merged_options_and_the_recipe(tiny_root, tmp_path, on
         ("dense", "d", "l1", 1e-3)
     assert recorded["config"] == str(path)
     assert recorded["config_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_an_abbreviated_config_flag_loads_the_recipe(tmp_path):
+    """argparse reads --conf as --config: the recipe must be applied, not only recorded in args.json."""
+    path = _write(tmp_path, 'lr = 0.002\n')
+    assert options.parse_args(["--conf", str(path)]).lr == 0.002
+    assert options.parse_args([f"--con={path}"]).lr == 0.002
+    assert "lr" in options.explicit_options(["--confi", str(path)])

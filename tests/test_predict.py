@@ -188,3 +188,15 @@ def test_predict_method_refuses_a_checkpoint_and_network_options(tmp_path, frame
     assert main.main(["--predict", "--method", "nearest", "--rgb", str(rgb), "--out", str(out)]) == 2
     assert "--method nearest fills the LiDAR: give --sparse" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_predict_takes_a_recipe_and_refuses_its_unused_keys(tmp_path, frame, capsys):
+    """--config itself is no ignored option; the recipe's keys are checked as typed ones are."""
+    sparse, _, _ = frame
+    (tmp_path / "keep.toml").write_text("keep-lidar = true\n")
+    (tmp_path / "lr.toml").write_text("lr = 0.1\n")
+    base = ["--predict", "--method", "nearest", "--sparse", str(sparse), "--cpu"]
+    assert main.main(base + ["--config", str(tmp_path / "keep.toml"), "--out", str(tmp_path / "a")]) == 0
+    assert main.main(base + ["--config", str(tmp_path / "lr.toml"), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "--lr: not used by --predict" in err and "--config" not in err

@@ -80,11 +80,16 @@ def test_predict_from_rig_point_clouds_writes_every_frame(rig, capsys):
     ("bad_npy", "expected N x 3 or N x 4 numbers"),
     ("png_and_bin", "are the same frame"),
     ("calib_for_pngs", "only used for point clouds"),
+    ("binary_calib", "not a text calibration file"),
 ])
 def test_bad_point_clouds_are_one_line_before_anything_is_written(rig, capsys, fault, message):
     argv = predict_argv(rig, rig / "out")
     if fault == "no_calibration":
         argv = [a for a in argv if a not in ("--lidar-to-camera", str(rig / "lidar_to_camera.txt"))]
+    elif fault == "binary_calib":  # --calib given a scan: named as --calib, not as the --sparse file
+        argv = [a for a in argv if a not in ("--lidar-to-camera", str(rig / "lidar_to_camera.txt"))]
+        (rig / "scan.bin").write_bytes(np.array([0.0, 0.5, 1.0, 0.2], np.float32).tobytes() + bytes([0x96, 0xff]))
+        argv += ["--calib", str(rig / "scan.bin")]
     elif fault == "truncated_bin":
         (rig / "points" / "f1.npy").unlink()
         (rig / "points" / "f1.bin").write_bytes(np.zeros(37, np.uint8).tobytes())
