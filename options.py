@@ -52,14 +52,14 @@ examples:
   # 4 GPUs (DistributedDataParallel); -b is the batch size of EACH process
   torchrun --nproc_per_node=4 main.py -m sparse+photo -i rgbd --data-folder /data/kitti -b 2
   # evaluate a checkpoint beside the classical fills (nearest neighbour, IP-Basic), and save the predictions
-  python main.py --evaluate results/RUN/best.pth --baselines --save-pred preds/
+  python main.py --evaluate results/RUN/last.pth --baselines --save-pred preds/
   # a KITTI test-server submission folder
-  python main.py --evaluate results/RUN/best.pth --test --save-pred submission/
+  python main.py --evaluate results/RUN/last.pth --test --save-pred submission/
   # your own data: dense depth PNG, colour PNG and a coloured point cloud
-  python main.py --predict results/RUN/best.pth --rgb img.png --sparse lidar.png \\
+  python main.py --predict results/RUN/last.pth --rgb img.png --sparse lidar.png \\
       --intrinsics K.txt --out out/
-  # the same with the shipped checkpoint (LiDAR only; the image colours the point cloud)
-  python main.py --predict --rgb img.png --sparse lidar.png --intrinsics calib_cam_to_cam.txt --out out/
+  # the shipped checkpoint (LiDAR only; the image colours the point cloud) on a KITTI Velodyne scan
+  python main.py --predict --keep-lidar --rgb img.png --sparse scan.bin --calib DATE_DIR --out out/
 """
 
 
@@ -73,7 +73,7 @@ def default_cache_dir() -> Path:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of main.py, one argparse group per purpose."""
-    parser = argparse.ArgumentParser(
+    parser = _OneLineErrorParser(
         prog="main.py", epilog=EPILOG, formatter_class=_HelpFormatter,
         description="Sparse-to-dense depth completion (Ma, Cavalheiro & Karaman, ICRA 2019): "
                     "train, evaluate, predict.")
@@ -86,6 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_logging_options(parser.add_argument_group("logging"))
     _add_eval_options(parser.add_argument_group("evaluation / prediction"))
     return parser
+
+
+class _OneLineErrorParser(argparse.ArgumentParser):
+    """A bad option is one line (``main.py: error: ...``, rc 2), not the 50-line usage before it
+    (``--help`` prints the usage)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -389,7 +397,8 @@ def _add_eval_options(group) -> None:
     group.add_argument("--intrinsics", type=Path, default=None,
                        help="with --predict: 9-number K file, folder of them, or KITTI calib_cam_to_cam.txt "
                             "(for the .ply point clouds; without it only the depth PNGs are written)")
-    group.add_argument("--camera", default="image_02", help="camera of a calib_cam_to_cam.txt")
+    group.add_argument("--camera", default="image_02",
+                       help="camera of a calib_cam_to_cam.txt (--intrinsics) or of --calib (image_02 / image_03)")
     group.add_argument("--out", type=Path, default=None, help="with --predict: output folder")
     group.add_argument("--ply", default="binary", choices=("binary", "ascii"), help="point cloud format")
     group.add_argument("--ply-max-depth", type=float, default=None,

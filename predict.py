@@ -206,10 +206,25 @@ def predict_projection(args: Namespace, pairs: list[tuple[str, Path | None, Path
                 raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: only used for point clouds "
                                  "(.bin / .npy) in --sparse, and it holds depth PNGs")
         return None
+    if args.calib is not None:
+        check_camera_folders(args.camera, [rgb for _, rgb, _ in pairs if rgb is not None] + clouds)
     try:
         return lidar_projection(args.calib, args.lidar_to_camera, args.intrinsics, args.camera)
     except (ValueError, OSError) as exc:  # the readers name the file
         raise InputError(f"--sparse {clouds[0]}: {exc}" if not str(exc).startswith("--") else str(exc)) from None
+
+
+def check_camera_folders(camera: str, paths: list[Path]) -> None:
+    """InputError when an input lies in another camera's folder than --camera (KITTI raw ``image_03/``, the
+    object benchmark's ``image_3/``): its points would be projected into the wrong camera, ~0.5 m aside."""
+    import re
+    wanted = camera.replace("image_", "").lstrip("0") or "0"
+    for path in paths:
+        for part in Path(path).parts[:-1]:
+            match = re.fullmatch(r"image_0?([0-3])", part)
+            if match and match.group(1) != wanted:
+                raise InputError(f"{path} lies in a folder of camera {part} but --camera is {camera}: give "
+                                 f"--camera image_0{match.group(1)} (the calibration's matrices of that camera)")
 
 
 def read_sparse(path: Path, projection: LidarProjection | None, image_hw: tuple[int, int] | None) -> np.ndarray:
@@ -322,9 +337,11 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
     print(described, flush=True)
     if projection is not None:
         print(f"point clouds projected with {projection.source}", flush=True)
-    if all(K is None for K in Ks.values()):
-        print("no --intrinsics: writing the depth PNGs only, no .ply point clouds (for those give a 9-number K "
-              "file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
+    without_k = [stem for stem, K in Ks.items() if K is None]
+    if without_k:
+        which = "" if len(without_k) == len(Ks) else f" for {len(without_k)} of {len(Ks)} inputs (the depth PNGs)"
+        print(f"no --intrinsics: writing the depth PNGs only, no .ply point clouds{which} (for those give a "
+              "9-number K file, a folder of <name>.txt or a KITTI calib_cam_to_cam.txt)", flush=True)
     for stem, rgb_path, sparse_path in pairs:
         rgb = read_rgb(rgb_path) if rgb_path is not None else None
         sparse = read_sparse(sparse_path, projection, rgb.shape[:2] if rgb is not None else None) \

@@ -6,7 +6,8 @@ runs it, at ``--height`` x ``--width`` (default 352 x 1216), batch 1, per thread
 - ``deployed``: ``deploy.DeployedNet`` in eager mode, the fill in torch (``baselines.torch_fill``);
 - ``export``: the same module as a ``torch.export`` program (``scripts/export_model.py --format export``);
 - ``onnxruntime``: the ONNX export run by ONNX Runtime on the CPU, when its packages are installed
-  (``requirements-export.txt``), with as many intra-op threads.
+  (``requirements-export.txt``), with as many intra-op threads (when they are missing or the export fails, the
+  log says so and the row has no ``onnxruntime``).
 
 All in this process, one after another, medians of ``--iters`` after ``--warmup``; ratios are against ``eager``
 at the same thread count.
@@ -37,7 +38,8 @@ def deploy_section(args, log: Callable[[str], None]) -> dict[str, Any]:
         batch = {key: value for key, value in (("rgb", rgb), ("d", sparse)) if key in net.modality}
         log(f"  {checkpoint.name}: exporting ...")
         program = export_program(module).module()
-        onnx_run = _onnx_session(module)
+        scratch = tempfile.TemporaryDirectory(prefix="s2d_onnx_")
+        onnx_run = _onnx_session(module, Path(scratch.name), log)
         rows = {}
         for n_threads in threads:
             torch.set_num_threads(n_threads)
@@ -57,6 +59,7 @@ def deploy_section(args, log: Callable[[str], None]) -> dict[str, Any]:
             log(f"    {n_threads} thread(s): " + ", ".join(f"{name} {value['ms']:.0f} ms"
                                                          for name, value in row.items() if isinstance(value, dict)))
         results["checkpoints"][checkpoint.name] = rows
+        scratch.cleanup()
     torch.set_num_threads(saved_threads)
     return results
 
@@ -76,17 +79,22 @@ def _frame(height: int, width: int, example_inputs) -> tuple[torch.Tensor, torch
     return example_inputs(height, width)
 
 
-def _onnx_session(module):
-    """A factory threads -> (rgb, sparse) -> output of ONNX Runtime on the module's ONNX export; None when the
-    ONNX packages are missing or the export fails (said in the table)."""
+def _onnx_session(module, folder: Path, log: Callable[[str], None]):
+    """A factory threads -> (rgb, sparse) -> output of ONNX Runtime on the module's ONNX export (written into
+    ``folder``); None when the ONNX packages are missing or the export fails (logged)."""
     import importlib.util
     if any(importlib.util.find_spec(name) is None for name in ("onnx", "onnxscript", "onnxruntime")):
+        log("    ONNX Runtime: not installed (pip install -r requirements-export.txt): not timed")
         return None
     import onnxruntime
 
     from scripts.export_model import export_onnx
-    path = Path(tempfile.mkdtemp(prefix="s2d_onnx_")) / "model.onnx"
-    export_onnx(module, path)
+    path = folder / "model.onnx"
+    try:
+        export_onnx(module, path)
+    except Exception as exc:  # noqa: BLE001 (any exporter failure: the other cases are still timed)
+        log(f"    ONNX export failed, not timed: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+        return None
 
     def make(n_threads: int):
         options = onnxruntime.SessionOptions()

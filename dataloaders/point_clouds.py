@@ -105,6 +105,10 @@ def lidar_projection(calib: Path | None, lidar_to_camera: Path | None, intrinsic
     ValueError / FileNotFoundError naming the option and the file."""
     if calib is not None and lidar_to_camera is not None:
         raise ValueError("--calib and --lidar-to-camera both give the LiDAR's calibration: give one")
+    try:
+        camera_index(camera)
+    except ValueError:
+        raise ValueError(f"--camera {camera}: expected image_02 or image_03 (image_00 .. image_03)") from None
     if calib is not None:
         calib = Path(calib)
         if calib.is_dir():
@@ -113,8 +117,10 @@ def lidar_projection(calib: Path | None, lidar_to_camera: Path | None, intrinsic
             raise FileNotFoundError(f"--calib {calib}: no such file or folder")
         return read_object_calib(calib, camera)
     if lidar_to_camera is not None:
-        if intrinsics is None or Path(intrinsics).is_dir():
+        if intrinsics is None:
             raise ValueError("--lidar-to-camera needs --intrinsics: the camera's 9-number K file")
+        if Path(intrinsics).is_dir():
+            raise ValueError(f"--intrinsics {intrinsics}: with --lidar-to-camera, one 9-number K file (not a folder)")
         return read_rig_calib(lidar_to_camera, intrinsics)
     raise ValueError("a point cloud (.bin / .npy) in --sparse needs the LiDAR's calibration: --calib DATE_DIR "
                      "(KITTI raw), --calib FILE (KITTI object benchmark), or --lidar-to-camera FILE with --intrinsics")
@@ -130,7 +136,8 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
             points = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as exc:
             raise ValueError(f"{path}: not a readable .npy array ({exc})") from None
-        if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.number):
+        real = np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)
+        if points.ndim != 2 or points.shape[1] not in (3, 4) or not real:
             raise ValueError(f"{path}: expected N x 3 or N x 4 numbers (x, y, z [, reflectance] in metres), "
                              f"got {points.dtype} of shape {points.shape}")
         points = points.astype(np.float64)

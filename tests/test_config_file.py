@@ -59,7 +59,7 @@ def test_a_bad_recipe_is_one_line_naming_the_file(tmp_path, capsys, text, messag
     with pytest.raises(SystemExit) as exit_info:
         main.main(["--config", str(path)])
     err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and "Traceback" not in "\n".join(err)
+    assert exit_info.value.code == 2 and len(err) == 1, err  # one line, no usage block, no traceback
     assert f"--config {path}: " in err[-1] and message in err[-1], err[-1]
 
 

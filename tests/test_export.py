@@ -131,8 +131,10 @@ def test_the_exported_shipped_checkpoint_equals_predict_on_real_frames(checkpoin
 @pytest.mark.parametrize("checkpoint", CHECKPOINTS, ids=lambda path: path.stem)
 def test_onnx_runtime_equals_predict_on_real_frames(checkpoint, tmp_path):
     frames = _real_frames()
+    keep_lidar = checkpoint.stem.startswith("synthetic_kitti_scale")  # the README's recommended use
     out = tmp_path / "m.onnx"
-    assert export_model.main([str(checkpoint), "--format", "onnx", "--out", str(out)]) == 0
+    argv = [str(checkpoint), "--format", "onnx", "--out", str(out)] + (["--keep-lidar"] if keep_lidar else [])
+    assert export_model.main(argv) == 0
     run = export_model.onnx_runner(out)
-    shares = _agreement(run, checkpoint, frames, tmp_path, keep_lidar=False)
+    shares = _agreement(run, checkpoint, frames, tmp_path, keep_lidar)
     assert min(shares) >= 0.999, shares

@@ -147,3 +147,15 @@ def test_an_object_benchmark_calibration_projects_as_the_raw_calibration(tmp_pat
     both = (ours > 0) & (raw > 0)
     assert both.sum() > 0.99 * (raw > 0).sum() > 10000
     assert np.median(np.abs(ours[both] - raw[both])) < 0.02
+
+
+def test_an_image_of_another_camera_than_camera_is_refused(tmp_path, capsys):
+    data = realdata("kitti_object_000001") / "data"
+    argv = ["--predict", "--method", "nearest", "--rgb", str(data / "image_3" / "0000000001.png"), "--sparse",
+            str(data / "velodyne" / "0000000001.bin"), "--calib", str(data / "calib" / "000001.txt"),
+            "--out", str(tmp_path / "out"), "--cpu"]
+    assert main.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "camera image_3 but --camera is image_02: give --camera image_03" in err[0], err
+    assert not (tmp_path / "out").exists()
+    assert main.main(argv + ["--camera", "image_03"]) == 0
