@@ -17,7 +17,7 @@ import helper
 import options
 from metrics import METRIC_KEYS, MetricAccumulator, as_devkit_scores, format_metrics_table
 from wiring import (InputError, ReadErrors, amp_settings, build_dataset, check_keep_lidar, check_network_options,
-                    load_model, make_loader, predict_batch, resolve_data_folder)
+                    load_model, make_loader, predict_batch, resolve_data_folder, wanted_cuda)
 
 # ============================================================================ evaluation core
 
@@ -200,7 +200,7 @@ def flatten_results(regions: Mapping[str, dict]) -> dict[str, Any]:
 
 def run_evaluate(args: Namespace, argv: list[str] | None) -> int:
     """Metrics of a checkpoint on --val (table + JSON + markdown), or a --test submission folder."""
-    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    device = torch.device("cuda" if wanted_cuda(args) else "cpu")
     net, state = load_model(args.evaluate, device)
     explicit = options.explicit_options(argv)
     check_network_options(args, explicit, net.to_config(), "--evaluate", args.evaluate)

@@ -494,14 +494,28 @@ class DistContext:
         return self.world_size > 1
 
 
-def init_distributed(force_cpu: bool, timeout_min: float = 60.0) -> DistContext:
-    """Read RANK / WORLD_SIZE / LOCAL_RANK (torchrun), pick the device, start the process group
+def cuda_wanted(device: str) -> bool:
+    """Whether ``--device`` (auto / cpu / cuda) runs on CUDA here; ValueError for ``cuda`` without it."""
+    if device == "cpu":
+        return False
+    available = torch.cuda.is_available()
+    if device == "cuda" and not available:
+        why = ("this torch is a CPU build (torch.version.cuda is None): install the CUDA build (README, "
+               "Train on KITTI)") if torch.version.cuda is None else "no GPU is visible (CUDA_VISIBLE_DEVICES?)"
+        raise ValueError(f"--device cuda: {why}")
+    return available
+
+
+def init_distributed(force_cpu: bool | str, timeout_min: float = 60.0) -> DistContext:
+    """Read RANK / WORLD_SIZE / LOCAL_RANK (torchrun), pick the device (``force_cpu``: a bool, or --device's
+    auto / cpu / cuda), start the process group
     (NCCL on CUDA, gloo on CPU) when there is more than one process; a collective that waits longer than
     ``timeout_min`` minutes for a process fails."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() and not force_cpu
+    device_choice = force_cpu if isinstance(force_cpu, str) else ("cpu" if force_cpu else "auto")
+    use_cuda = cuda_wanted(device_choice)
     if use_cuda:
         n_local, n_gpus = int(os.environ.get("LOCAL_WORLD_SIZE", "1")), torch.cuda.device_count()
         if n_local > n_gpus:  # two ranks on one GPU: NCCL refuses them at the first collective

@@ -269,7 +269,10 @@ def _add_training_options(group) -> None:
                             "--resume: fresh optimiser, schedule and run folder; the network options come "
                             "from the checkpoint)")
     group.add_argument("--seed", type=int, default=0, help="random seed (process rank is added)")
-    group.add_argument("--cpu", action="store_true", help="run on the CPU even if CUDA is available")
+    group.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                       help="auto: CUDA when this torch has it and a GPU is visible, else the CPU; cuda: fail in "
+                            "one line otherwise (never inherited by --resume)")
+    group.add_argument("--cpu", action="store_true", help="the same as --device cpu")
     group.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm across processes (torchrun; CUDA only)")
     group.add_argument("--dist-timeout", type=float, default=60.0, metavar="MIN",
                        help="torchrun: minutes a process waits for the others at a collective (rank 0 validates "
@@ -496,6 +499,7 @@ def split_speed_options(argv: list[str]) -> tuple[list[str], list[str]]:
 
 # Options a resumed run takes from the command line, never from the checkpoint.
 NOT_INHERITED = {"resume", "init_from", "evaluate", "predict", "start_epoch", "test", "save_pred", "baselines",
+                 "device", "cpu",  # where a run continues is this machine's business
                  "keep_lidar", "eval_out", "rgb", "sparse", "intrinsics", "out"}
 
 
@@ -526,6 +530,11 @@ def merge_resumed_args(saved: dict, args: argparse.Namespace, explicit: set[str]
 def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     """Resolve defaults that depend on other options; ValueError naming the option when inconsistent."""
     _check_actions(args)
+    if args.cpu:
+        if args.device == "cuda":
+            raise ValueError("--cpu and --device cuda contradict each other: give one")
+        args.device = "cpu"
+    args.cpu = args.device == "cpu"
     _warn_ignored_options(args)
     apply_loss_preset(args)
     _check_ranges(args)

@@ -17,7 +17,8 @@ from config_file import file_sha256
 from dataloaders.point_clouds import (POINT_SUFFIXES, LidarProjection, is_point_cloud, lidar_projection,
                                       point_cloud_depth)
 from model import DepthCompletionNet
-from wiring import InputError, amp_settings, check_keep_lidar, check_network_options, load_model, predict_batch
+from wiring import (InputError, amp_settings, check_keep_lidar, check_network_options, load_model, predict_batch,
+                    wanted_cuda)
 
 # ============================================================================ --predict
 
@@ -119,7 +120,7 @@ def read_predict_intrinsics(path: Path | None, stem: str, camera: str, image: Pa
 # every other option given with it (a dataset's, a training's, a loss's, an evaluation's) is refused.
 PREDICT_USES = {"predict", "rgb", "sparse", "calib", "lidar_to_camera", "intrinsics", "camera", "out", "ply",
                 "ply_max_depth", "color_bar",
-                "keep_lidar", "vis_max_depth", "colormap", "cpu", "threads", "amp", "channels_last", "no_progress",
+                "keep_lidar", "vis_max_depth", "colormap", "cpu", "device", "threads", "amp", "channels_last", "no_progress",
                 "method", "zero_above_lidar"}
 # What only a network uses besides the network options: refused with --method nearest / ip_basic.
 NETWORK_SPEED = {"amp", "channels_last"}
@@ -309,7 +310,7 @@ def run_predict(args: Namespace, argv: list[str] | None = None) -> int:
         raise InputError(f"{names}: not used by --predict (it reads --rgb / --sparse files, not a dataset, and "
                          "trains or scores nothing): omit it")
     if args.method == "network":
-        device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+        device = torch.device("cuda" if wanted_cuda(args) else "cpu")
         net, state = load_model(args.predict, device)
         check_network_options(args, explicit, net.to_config(), "--predict", args.predict)
         check_keep_lidar(args, net.modality)

@@ -778,8 +778,8 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         if "model_config" in resume_state:
             check_resume_network(args, explicit, resume_state)
     try:
-        ctx = helper.init_distributed(args.cpu, args.dist_timeout)
-    except ValueError as exc:  # more local processes than GPUs
+        ctx = helper.init_distributed(args.device, args.dist_timeout)
+    except ValueError as exc:  # --device cuda without CUDA, more local processes than GPUs
         raise InputError(str(exc)) from None
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     trainer = None
@@ -838,7 +838,7 @@ def check_sync_bn(args: Namespace, ctx: helper.DistContext, explicit: set[str]) 
 
 def run_final_evaluation(checkpoint: Path, train_args: Namespace) -> int:
     """--final-eval: evaluate the run's last (or best) checkpoint beside the classical fills (--baselines)."""
-    argv = ["--evaluate", str(checkpoint), "--baselines", "--no-progress"]
+    argv = ["--evaluate", str(checkpoint), "--baselines", "--no-progress", "--device", train_args.device]
     if train_args.max_val_samples:
         argv += ["--max-val-samples", str(train_args.max_val_samples)]
     if train_args.threads:

@@ -38,6 +38,14 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def wanted_cuda(args: Namespace) -> bool:
+    """--device (auto / cpu / cuda) on this machine; InputError for cuda without CUDA."""
+    try:
+        return helper.cuda_wanted(getattr(args, "device", "cpu" if args.cpu else "auto"))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+
+
 def amp_settings(choice: str | None, device: torch.device) -> tuple[torch.dtype | None, bool]:
     """(autocast dtype or None, use a GradScaler) for --amp on ``device``."""
     if choice is None:

@@ -63,3 +63,33 @@ def test_checkpoints_hold_cpu_tensors_only(tmp_path, monkeypatch):
     loaded = torch.load(tmp_path / "c.pth", weights_only=True)
     assert torch.equal(loaded["model"]["w"], weight.detach()) and not loaded["model"]["w"].requires_grad
     assert loaded["history"][1][1] == "x" and isinstance(loaded["history"][1], tuple) and loaded["epoch"] == 4
+
+
+def test_device_cuda_without_cuda_is_one_line(monkeypatch, tmp_path, capsys):
+    import main
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.version, "cuda", None)
+    assert main.main(["-m", "dense", "--device", "cuda", "--data-folder", str(tmp_path), "--result-dir",
+                      str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device cuda: this torch is a CPU build" in err[0]
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(SystemExit):
+        main.main(["--cpu", "--device", "cuda"])
+    assert "--cpu and --device cuda contradict each other" in capsys.readouterr().err
+
+
+def test_cpu_is_device_cpu_and_a_resumed_run_does_not_inherit_it():
+    import options
+    assert options.parse_args(["--cpu"]).device == "cpu" and options.parse_args(["--device", "cpu"]).cpu
+    args = options.parse_args([])
+    assert (args.device, args.cpu) == ("auto", False)
+    merged = options.merge_resumed_args({"device": "cpu", "cpu": True, "lr": 0.5}, args, set())
+    assert (merged.device, merged.cpu, merged.lr) == ("auto", False, 0.5)  # a GPU machine may take it over
+
+
+def test_auto_picks_cuda_when_there_is_a_gpu(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert helper.cuda_wanted("auto") and helper.cuda_wanted("cuda") and not helper.cuda_wanted("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert not helper.cuda_wanted("auto")
