@@ -203,6 +203,17 @@ def resnet_stage(n_in: int, n_out: int, n_blocks: int, stride: int) -> nn.Sequen
     return nn.Sequential(*blocks)
 
 
+def _no_tf32(x: torch.Tensor):
+    """A context without TF32 convolutions for CUDA tensors (cuDNN's default on Ampere and later), a no-op
+    elsewhere (and so in a program exported on the CPU)."""
+    import contextlib
+    if not x.is_cuda:
+        return contextlib.nullcontext()
+    cudnn = torch.backends.cudnn
+    return cudnn.flags(enabled=cudnn.enabled, benchmark=cudnn.benchmark, deterministic=cudnn.deterministic,
+                       allow_tf32=False)
+
+
 class DepthCompletionNet(nn.Module):
     """Encoder-decoder depth completion network (see the module docstring for the layer table).
 
@@ -439,7 +450,7 @@ class DepthCompletionNet(nn.Module):
             x = self._decoder_step(k, x, skips)
         # The last conv in float32 even under --amp: its output is the depth (metres / output_scale) of
         # the paper's network, and bf16's 8 significant bits would round it to 20-40 cm steps beyond 25 m.
-        with torch.autocast(x.device.type, enabled=False):
+        with torch.autocast(x.device.type, enabled=False), _no_tf32(x):  # TF32 keeps 10 bits: as bad as bf16
             y = self.convtf(x.to(self.convtf[0].weight.dtype))
         # Cropped back by a negative pad rather than a slice: a new dense tensor, so that torch.export need not
         # decide whether the slice of the padded size is contiguous (which would fix the exported sizes).

@@ -273,6 +273,10 @@ def _add_training_options(group) -> None:
                        help="auto: CUDA when this torch has it and a GPU is visible, else the CPU; cuda: fail in "
                             "one line otherwise (never inherited by --resume)")
     group.add_argument("--cpu", action="store_true", help="the same as --device cpu")
+    group.add_argument("--deterministic", action="store_true",
+                       help="on CUDA: no cuDNN autotuning and torch's deterministic algorithms where they exist "
+                            "(slower; grid_sample's backward, in the photometric loss, has none); the CPU is "
+                            "deterministic without it")
     group.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm across processes (torchrun; CUDA only)")
     group.add_argument("--dist-timeout", type=float, default=60.0, metavar="MIN",
                        help="torchrun: minutes a process waits for the others at a collective (rank 0 validates "

@@ -42,9 +42,9 @@ from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
 from metrics import METRIC_KEYS, MetricAccumulator, is_better
 from model import DepthCompletionNet, count_parameters
 from wiring import (FREE_NETWORK_OPTIONS, NETWORK_OPTIONS, DataError, InputError, ReadErrors, amp_settings,
-                    autocast, build_criterion, build_dataset, check_network_options, drop_input_points,
-                    make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder, seed_everything,
-                    to_device)
+                    autocast, build_criterion, build_dataset, check_network_options, configure_backends,
+                    drop_input_points, make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder,
+                    seed_everything, to_device)
 
 # ============================================================================ training
 
@@ -781,6 +781,7 @@ def run_training(args: Namespace, argv: list[str] | None) -> int:
         ctx = helper.init_distributed(args.device, args.dist_timeout)
     except ValueError as exc:  # --device cuda without CUDA, more local processes than GPUs
         raise InputError(str(exc)) from None
+    configure_backends(ctx.device, args.deterministic)
     locks = []  # the run folder's lock, held until the job (and --final-eval) ends
     trainer = None
     try:

@@ -38,6 +38,19 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def configure_backends(device: torch.device, deterministic: bool) -> None:
+    """The entry point's backend choices for a run on ``device``: on CUDA, cuDNN autotuning for the fixed
+    training and validation sizes (``cudnn.benchmark``), unless ``deterministic`` (--deterministic), which
+    also asks torch for deterministic algorithms (grid_sample's CUDA backward has none: torch then warns, and
+    the photometric runs are not bit-reproducible on CUDA). The CPU is deterministic as it is."""
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS's condition for determinism
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = not deterministic
+        torch.backends.cudnn.deterministic = deterministic
+
+
 def wanted_cuda(args: Namespace) -> bool:
     """--device (auto / cpu / cuda) on this machine; InputError for cuda without CUDA."""
     try:

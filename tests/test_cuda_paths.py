@@ -93,3 +93,31 @@ def test_auto_picks_cuda_when_there_is_a_gpu(monkeypatch):
     assert helper.cuda_wanted("auto") and helper.cuda_wanted("cuda") and not helper.cuda_wanted("cpu")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert not helper.cuda_wanted("auto")
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_cudnn_autotunes_unless_deterministic(deterministic, monkeypatch):
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", False)
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
+    before = torch.are_deterministic_algorithms_enabled()
+    try:
+        wiring.configure_backends(torch.device("cuda"), deterministic)
+        assert torch.backends.cudnn.benchmark is (not deterministic)
+        assert torch.backends.cudnn.deterministic is deterministic
+        assert torch.are_deterministic_algorithms_enabled() is deterministic
+        assert ("CUBLAS_WORKSPACE_CONFIG" in __import__("os").environ) is deterministic
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def test_the_fp32_head_has_no_tf32_on_cuda(monkeypatch):
+    """The last conv's context turns cuDNN's TF32 off for CUDA tensors and is a no-op on the CPU."""
+    import contextlib
+
+    import model
+    assert isinstance(model._no_tf32(torch.zeros(1)), contextlib.nullcontext)
+    monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
+    with model._no_tf32(torch.zeros(1)):
+        assert torch.backends.cudnn.allow_tf32 is False
+    assert torch.backends.cudnn.allow_tf32 is True
