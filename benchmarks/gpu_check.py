@@ -11,8 +11,14 @@ slow or failing step is reported and the others still run:
             GPU memory per case (scripts/benchmark.py --sections levers)
   train     ~60 s of sparse+photo training through the real loader on the synthetic set, poses from
             the tables, bf16 + channels_last: samples/s, data vs compute seconds per step, peak memory
+  trainer   the real main.py: a short sparse+photo training with the IP-Basic scaffold (on the GPU, in
+            torch), poses from the tables, bf16 + channels_last, a mid-epoch checkpoint, one validation,
+            then --resume for a second epoch and its validation; step time from train.csv and the GPU's
+            utilisation sampled by nvidia-smi meanwhile
+  torchrun  with two or more GPUs: the same training in 2 processes (DDP, NCCL), one epoch
   compile   torch.compile (+ channels_last + bf16) for inference, then for training: last, as its
             compilation is the slowest and least predictable part
+The environment is checked first (torch with CUDA, the other requirements): one line each, rc 2.
 ``--dry-run`` runs the same steps on the CPU at toy sizes (the test suite does), without compile.
 
     scripts/gpu_check.sh OUT_DIR                 # on the CUDA machine
@@ -43,7 +49,9 @@ SCRIPTS = REPO / "scripts"
 EAGER_LEVERS_CPU = ("amp_bf16", "channels_last", "channels_last+amp_bf16")
 EAGER_LEVERS_CUDA = EAGER_LEVERS_CPU + ("cudnn_benchmark+channels_last+amp_bf16",)
 COMPILE_LEVER = "compile+channels_last+amp_bf16"
-STEP_CAPS_S = {"data": 120, "poses": 90, "network": 180, "train_extra": 120}
+# per-step caps that fit the default 8-minute budget together (compile takes what is left)
+STEP_CAPS_S = {"data": 90, "poses": 60, "network": 120, "train_extra": 45, "trainer": 90, "torchrun": 60}
+REQUIRED_MODULES = ("torch", "numpy", "cv2", "skimage", "scipy", "PIL", "tqdm", "tensorboard")
 REPORT_RESERVE_S = 10
 LOG_TAIL_LINES = 30
 
@@ -86,12 +94,12 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     if args.dry_run:
         base = {"device": "cpu", "height": 32, "width": 96, "batch_size": 1, "layers": 18, "iters": 1, "warmup": 0,
                 "gemm_size": 128, "synthetic_hw": (64, 224), "drives": 2, "frames": 12, "train_seconds": 3.0,
-                "workers": 1, "train_batch_size": 1, "train_amp": None, "compile": False,
+                "workers": 1, "train_batch_size": 1, "train_amp": None, "compile": False, "trainer_samples": 4,
                 "eager_levers": EAGER_LEVERS_CPU}
     else:
         base = {"device": "cuda", "height": 352, "width": 1216, "batch_size": 8, "layers": 34, "iters": 10, "warmup": 1,
                 "gemm_size": None, "synthetic_hw": (375, 1242), "drives": 16, "frames": 16, "train_seconds": 60.0,
-                "workers": max(1, min(12, cpus - 2)), "train_batch_size": 8, "train_amp": "bf16",
+                "workers": max(1, min(12, cpus - 2)), "train_batch_size": 8, "train_amp": "bf16", "trainer_samples": 64,
                 "compile": True, "eager_levers": EAGER_LEVERS_CUDA}
     for name in ("train_seconds", "workers", "iters"):
         if getattr(args, name) is not None:
@@ -203,6 +211,7 @@ def run_steps(args: argparse.Namespace, cfg: dict[str, Any], work: Path, deadlin
         train += ["--train-amp", cfg["train_amp"]]
     run("train", benchmark_command(python, cfg, parts["train"], train),
         cfg["train_seconds"] + STEP_CAPS_S["train_extra"], needs=("data",))
+    run_trainer(run, cfg, synthetic, poses, work, steps)
     for mode in ("infer", "train"):
         name = f"compile_{mode}"
         if not cfg["compile"]:
@@ -211,6 +220,98 @@ def run_steps(args: argparse.Namespace, cfg: dict[str, Any], work: Path, deadlin
         run(name, benchmark_command(python, cfg, parts[name], network_extra(cfg, (COMPILE_LEVER,), mode, True)),
             math.inf)
     return {"steps": steps, "parts": {name: read_json(path) for name, path in parts.items()}}
+
+
+def trainer_command(python: str, cfg: dict[str, Any], synthetic: Path, poses: Path, runs: Path, name: str,
+                    *extra: str) -> list[str]:
+    """main.py on the generated set: sparse+photo, IP-Basic scaffold, ResNet-18, poses from the tables."""
+    command = [python, str(REPO / "main.py"), "--data-folder", str(synthetic), "--pose-cache", str(poses),
+               "-m", "sparse+photo", "-i", "rgbd", "-l", "18", "--scaffold", "ipbasic", "--w-photo", "10",
+               "--lr", "5e-4", "-b", str(cfg["train_batch_size"]), "-w", str(cfg["workers"]),
+               "--max-train-samples", str(cfg["trainer_samples"]), "--max-val-samples", "2", "--epochs", "1",
+               "--save-every-steps", "2", "--device", cfg["device"], "--result-dir", str(runs), "--run-name", name,
+               "--no-progress", "--no-tensorboard", "--vis-samples", "1"]
+    if cfg["device"] == "cuda":
+        command += ["--amp", "--channels-last", "--pin-memory", "--persistent-workers"]
+    return command + list(extra)
+
+
+def run_trainer(run, cfg: dict[str, Any], synthetic: Path, poses: Path, work: Path,
+                steps: dict[str, dict[str, Any]]) -> None:
+    """The trainer step (and torchrun with two or more GPUs): main.py for real, a --resume, validations."""
+    python, runs = sys.executable, work / "runs"
+    sampler = UtilisationSampler() if cfg["device"] == "cuda" else None
+    run("trainer", trainer_command(python, cfg, synthetic, poses, runs, "single"), STEP_CAPS_S["trainer"] / 2,
+        needs=("data", "poses"))
+    run("trainer_resume", [python, str(REPO / "main.py"), "--resume", str(runs / "single" / "last.pth"),
+                           "--epochs", "2", "--no-progress"], STEP_CAPS_S["trainer"] / 2, needs=("trainer",))
+    steps["trainer"]["figures"] = trainer_figures(runs / "single", sampler.stop() if sampler else None)
+    n_gpus = cfg.get("n_gpus", 0)
+    if n_gpus < 2:
+        steps["torchrun"] = skipped(f"{n_gpus} GPU(s): needs two")
+        return
+    run("torchrun", [python, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                     *trainer_command(python, cfg, synthetic, poses, runs, "ddp")[1:]], STEP_CAPS_S["torchrun"],
+        needs=("data", "poses"))
+
+
+def trainer_figures(run_dir: Path, utilisation: list[float] | None) -> dict[str, Any]:
+    """What the trainer's run folder says: steps, samples/s, data and compute seconds per step per epoch, the
+    validations, the checkpoints; and the GPU utilisation samples (percent) taken while it ran."""
+    import csv
+    figures: dict[str, Any] = {"checkpoints": sorted(p.name for p in run_dir.glob("*.pth"))}
+    for name in ("train", "val"):
+        path = run_dir / f"{name}.csv"
+        figures[name] = list(csv.DictReader(path.open())) if path.is_file() else []
+    figures["epochs"] = [{key: row.get(key) for key in ("epoch", "n_steps", "samples_per_s", "time_data",
+                                                          "time_compute", "total")} for row in figures.pop("train")]
+    figures["validations"] = [{key: row.get(key) for key in ("epoch", "rmse", "mae")} for row in figures.pop("val")]
+    if utilisation:
+        figures["gpu_utilisation_pct"] = {"median": sorted(utilisation)[len(utilisation) // 2],
+                                          "max": max(utilisation), "n_samples": len(utilisation)}
+    return figures
+
+
+class UtilisationSampler:
+    """nvidia-smi's utilization.gpu of GPU 0 once a second, in a thread, until ``stop``."""
+
+    def __init__(self):
+        self.samples: list[float] = []
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        if shutil.which("nvidia-smi"):
+            self._thread.start()
+
+    def _poll(self) -> None:
+        while not self._done.wait(1.0):
+            done = subprocess.run(["nvidia-smi", "--query-gpu=utilization.gpu", "--format=csv,noheader,nounits",
+                                   "-i", "0"], capture_output=True, text=True, timeout=10)
+            try:
+                self.samples.append(float(done.stdout.strip().splitlines()[0]))
+            except (ValueError, IndexError):
+                continue
+
+    def stop(self) -> list[float]:
+        self._done.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        return self.samples
+
+
+def check_environment(device: str) -> list[str]:
+    """One line per missing requirement (a module of requirements.txt, a CUDA build for the real check)."""
+    import importlib.util
+    problems = [f"gpu_check.sh: error: Python module {name} is missing: pip install -r requirements.txt"
+                for name in REQUIRED_MODULES if importlib.util.find_spec(name) is None]
+    if not problems and device == "cuda":
+        import torch
+        if torch.version.cuda is None:
+            problems.append(f"gpu_check.sh: error: torch {torch.__version__} is a CPU build: install the CUDA build "
+                            "(README, Train on KITTI), or add --dry-run")
+        elif not torch.cuda.is_available():
+            problems.append("gpu_check.sh: error: CUDA is not available here (no GPU visible; run it on the CUDA "
+                            "machine, or add --dry-run)")
+    return problems
 
 
 # ============================================================================ report
@@ -272,9 +373,16 @@ def summarise(args: argparse.Namespace, cfg: dict[str, Any], env: dict[str, Any]
 
 
 def all_ok(steps: dict[str, dict[str, Any]]) -> bool:
-    """Every step ok, the compile steps may be skipped (--no-compile, dry run)."""
-    return all(step["status"] == "ok" or (name.startswith("compile") and step["status"] == "skipped")
+    """Every step ok; the compile steps may be skipped (--no-compile, dry run), torchrun too (one GPU)."""
+    return all(step["status"] == "ok" or (name.startswith(("compile", "torchrun")) and step["status"] == "skipped")
                for name, step in steps.items())
+
+
+def _num(text: Any) -> float | None:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return None
 
 
 def _f(value: Any, spec: str = ".2f", missing: str = "-") -> str:
@@ -333,6 +441,23 @@ def markdown(summary: dict[str, Any]) -> str:
                   f"| batch, loader workers, amp, images | {train['n_batch']}, {train['workers']}, "
                   f"{cfg['train_amp'] or 'fp32'} + channels_last, {train['image_hw'][0]} x {train['image_hw'][1]} |",
                   f"| poses from the tables | {'yes' if train.get('pose_tables') else 'no'} |"]
+    trainer = summary["steps"].get("trainer", {}).get("figures")
+    lines += ["", "## main.py: sparse+photo with the IP-Basic scaffold, a checkpoint, --resume, validations", ""]
+    if not trainer or not trainer.get("epochs"):
+        lines.append("not measured (see the steps below)")
+    else:
+        lines += ["| epoch | steps | samples/s | data s / step | compute s / step | val RMSE mm |",
+                  "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+        rmse = {row["epoch"]: row["rmse"] for row in trainer["validations"]}
+        for row in trainer["epochs"]:
+            lines.append(f"| {row['epoch']} | {row['n_steps']} | {_f(_num(row['samples_per_s']))} | "
+                         f"{_f(_num(row['time_data']), '.3f')} | {_f(_num(row['time_compute']), '.3f')} | "
+                         f"{_f(_num(rmse.get(row['epoch'])), '.0f')} |")
+        utilisation = trainer.get("gpu_utilisation_pct")
+        lines.append("" if utilisation is None else
+                     f"\nGPU utilisation while it ran (nvidia-smi, 1 s samples): median {utilisation['median']:.0f} %, "
+                     f"max {utilisation['max']:.0f} % ({utilisation['n_samples']} samples).")
+        lines.append(f"Checkpoints: {', '.join(trainer['checkpoints'])}.")
     poses = summary["poses"]
     if poses:
         lines += ["", f"Pose tables: {poses['pairs']} pairs, success {100 * poses['success_rate']:.1f} %, "
@@ -352,11 +477,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
     cfg = settings(args)
-    import torch
-    if cfg["device"] == "cuda" and not torch.cuda.is_available():
-        print("gpu_check.sh: error: CUDA is not available here (run it on the CUDA machine, or add --dry-run)",
-              file=sys.stderr)
+    problems = check_environment(cfg["device"])
+    if problems:
+        print("\n".join(problems), file=sys.stderr)
         return 2
+    import torch
+    cfg["n_gpus"] = torch.cuda.device_count() if cfg["device"] == "cuda" else 0
     try:
         args.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

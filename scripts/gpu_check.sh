@@ -4,7 +4,10 @@
 # ResNet-34 at 352 x 1216, batch 8, inference and training: fp32 vs bf16 autocast, channels_last,
 # cudnn.benchmark and torch.compile (samples/s, speed-up, peak GPU memory per case), and ~60 s of
 # sparse+photo training through the real loader (samples/s, data vs compute seconds per step, peak
-# GPU memory). Writes OUT_DIR/gpu_check.json and OUT_DIR/gpu_check.md (benchmarks/gpu_check.py).
+# GPU memory), then the real main.py (sparse+photo with the IP-Basic scaffold, a checkpoint, --resume, two
+# validations; GPU utilisation from nvidia-smi) and, with two GPUs, a 2-process torchrun. It checks its
+# environment first (torch with CUDA, the other requirements; one line each, rc 2).
+# Writes OUT_DIR/gpu_check.json and OUT_DIR/gpu_check.md (benchmarks/gpu_check.py).
 #
 #   scripts/gpu_check.sh OUT_DIR                 # on the CUDA machine
 #   scripts/gpu_check.sh OUT_DIR --dry-run       # the same steps on a CPU at toy sizes (the test suite runs it)

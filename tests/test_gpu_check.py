@@ -28,7 +28,12 @@ def test_dry_run_writes_one_json_and_one_markdown(tmp_path):
     summary = json.loads((out / "gpu_check.json").read_text())
     assert summary["dry_run"] and summary["all_ok"] and summary["config"]["device"] == "cpu"
     steps = summary["steps"]
-    assert [name for name, step in steps.items() if step["status"] == "ok"] == ["data", "poses", "network", "train"]
+    assert [name for name, step in steps.items() if step["status"] == "ok"] == \
+        ["data", "poses", "network", "train", "trainer", "trainer_resume"]
+    assert steps["torchrun"]["status"] == "skipped"  # no two GPUs
+    trainer = steps["trainer"]["figures"]  # the real main.py: trained, checkpointed, resumed, validated twice
+    assert [row["epoch"] for row in trainer["epochs"]] == ["0", "1"] and len(trainer["validations"]) == 2
+    assert {"last.pth", "best.pth"} <= set(trainer["checkpoints"])
     assert steps["compile_infer"]["status"] == steps["compile_train"]["status"] == "skipped"
     for mode in ("infer", "train"):
         rows = summary["network"][mode]
@@ -40,7 +45,8 @@ def test_dry_run_writes_one_json_and_one_markdown(tmp_path):
     assert summary["poses"]["pairs"] > 0 and summary["poses"]["missing"] == 0
     assert summary["peak_memory_mib"] > 0
     text = (out / "gpu_check.md").read_text()
-    for heading in ("# GPU check (dry run on the CPU)", "## Network", "## sparse+photo training run", "## Steps"):
+    for heading in ("# GPU check (dry run on the CPU)", "## Network", "## sparse+photo training run", "## Steps",
+                    "## main.py: sparse+photo with the IP-Basic scaffold"):
         assert heading in text
     assert "| channels_last+amp_bf16 |" in text and "data per step" in text
 
@@ -59,8 +65,24 @@ def test_bad_input_is_one_line_rc2(tmp_path, args, message):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="on a CUDA machine this would start the real check")
 def test_without_cuda_the_real_check_refuses_in_one_line(tmp_path):
     done = run_check(str(tmp_path / "out"), timeout=60)
-    assert done.returncode == 2 and "CUDA is not available" in done.stderr
+    expected = "is a CPU build: install the CUDA build" if torch.version.cuda is None else "CUDA is not available"
+    assert done.returncode == 2 and expected in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_the_environment_is_checked_first_one_line_per_missing_module(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(gpu_check, "REQUIRED_MODULES", ("torch", "no_such_module_a", "no_such_module_b"))
+    assert gpu_check.main([str(tmp_path / "out"), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"gpu_check.sh: error: Python module {name} is missing: pip install -r requirements.txt"
+                   for name in ("no_such_module_a", "no_such_module_b")]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_step_caps_fit_the_default_budget():
+    caps = gpu_check.STEP_CAPS_S
+    total = caps["data"] + caps["poses"] + caps["network"] + 60 + caps["train_extra"] + caps["trainer"]
+    assert total + gpu_check.REPORT_RESERVE_S <= 480  # torchrun (two GPUs) and compile take what is left
 
 
 def test_report_of_a_timed_out_compile_and_a_failed_step():
