@@ -528,11 +528,11 @@ class DepthCompletionLoss(nn.Module):
         return self.photometric(pred, _require(batch, "rgb", mode), nears, poses, _require(batch, "K", mode),
                                 mask=mask, pose_valid=flags, automask_exempt=exempt)
 
-    def forward(self, pred: torch.Tensor, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, pred: torch.Tensor, batch: Mapping) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """pred: ``N x 1 x H x W`` predicted depth, metres; batch: the loader's dict (docs/conventions.md).
 
         Returns:
-            (total scalar tensor, {"depth", "photo", "smooth", "total"} as floats; unused terms are 0).
+            (total scalar tensor, {"depth", "photo", "smooth", "total"} as detached 0-dim tensors; unused terms are 0).
         """
         zero = zero_with_grad(pred)
         supervision = self._supervision(batch)
@@ -546,5 +546,8 @@ class DepthCompletionLoss(nn.Module):
                 smooth = (self.smoothness(pred) if self.smooth_kind == "second"
                           else self.smoothness(pred, _require(batch, "rgb", self.train_mode)))
         total = depth_loss + self.w_photo * photo + self.w_smooth * smooth
-        parts = {"depth": depth_loss.item(), "photo": photo.item(), "smooth": smooth.item(), "total": total.item()}
+        # 0-dim tensors on the loss's device, not floats: reading them (.item()) is a host synchronisation on a
+        # GPU, so the trainer accumulates them there and reads them at logging steps and at the epoch's end.
+        parts = {"depth": depth_loss.detach(), "photo": photo.detach(), "smooth": smooth.detach(),
+                 "total": total.detach()}
         return total, parts

@@ -54,6 +54,21 @@ def _check_shape(name: str, tensor: torch.Tensor, ndim: int, dims: dict[int, int
         raise ValueError(f"{name} must be {' x '.join(want)}, got {tuple(tensor.shape)}")
 
 
+def invert_intrinsics(K: torch.Tensor) -> torch.Tensor:
+    """``K^-1`` of ``N x 3 x 3`` intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``. On an accelerator in closed
+    form (``torch.linalg.inv`` checks for singular matrices and so waits for the GPU every call); on the CPU
+    ``torch.linalg.inv``, as every figure of this project was computed."""
+    if K.device.type == "cpu":
+        return torch.linalg.inv(K)
+    fx, s, cx = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2]
+    fy, cy = K[:, 1, 1], K[:, 1, 2]
+    zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+    rows = [torch.stack([1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], dim=-1),
+            torch.stack([zero, 1 / fy, -cy / fy], dim=-1),
+            torch.stack([zero, zero, one], dim=-1)]
+    return torch.stack(rows, dim=1)
+
+
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Camera points ``K^-1 [u, v, 1]^T * depth`` of every pixel.
 
@@ -67,7 +82,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     _check_shape("K", K, 3, {0: depth.shape[0], 1: 3, 2: 3})
     n_batch, _, height, width = depth.shape
     pixels = pixel_grid(height, width, depth.device, depth.dtype)
-    rays = torch.linalg.inv(K.to(depth.dtype)) @ pixels  # N x 3 x HW
+    rays = invert_intrinsics(K.to(depth.dtype)) @ pixels  # N x 3 x HW
     return rays.reshape(n_batch, 3, height, width) * depth
 
 

@@ -221,6 +221,61 @@ class MetricAccumulator:
         return out
 
 
+class TrainingMetrics:
+    """The train RMSE and MAE of an epoch (mm, the devkit's mean over images), summed on the predictions' device:
+    adding a batch reads nothing back to the host (a GPU synchronisation per step); ``count``, ``mean`` and
+    ``state_dict`` read the sums. ``state_dict`` / ``load_state_dict`` speak ``MetricAccumulator``'s format
+    (the other metrics 0), so mid-epoch checkpoints of either load into the other."""
+
+    def __init__(self) -> None:
+        self._sums = None  # float64 [rmse sum, mae sum, images averaged, images skipped, pixels]
+        self._restored = {"rmse": 0.0, "mae": 0.0, "count": 0, "n_skipped": 0, "n_pixels": 0}
+
+    def add(self, pred, gt) -> None:
+        """pred, gt: N x 1 x H x W metres (GT 0 = no label), on one device."""
+        pred_t, gt_t, valid = _as_batch(pred, gt, None, single_image=False)
+        valid = valid.to(torch.float64)
+        err = pred_t.to(torch.float64).clamp_min(MIN_PRED_DEPTH) - gt_t.to(torch.float64)
+        n_pixels = valid.sum(dim=(1, 2))
+        has_gt = n_pixels > 0
+        n_safe = n_pixels.clamp_min(1.0)
+        rmse = torch.sqrt((err * err * valid).sum(dim=(1, 2)) / n_safe) * 1000.0
+        mae = (err.abs() * valid).sum(dim=(1, 2)) / n_safe * 1000.0
+        has = has_gt.to(torch.float64)
+        batch = torch.stack([(rmse * has).sum(), (mae * has).sum(), has.sum(), (1.0 - has).sum(), n_pixels.sum()])
+        self._sums = batch if self._sums is None else self._sums + batch.to(self._sums.device)
+
+    def _read(self) -> dict:
+        out = dict(self._restored)
+        if self._sums is not None:
+            rmse, mae, count, skipped, n_pixels = self._sums.tolist()
+            out.update(rmse=out["rmse"] + rmse, mae=out["mae"] + mae, count=out["count"] + int(round(count)),
+                       n_skipped=out["n_skipped"] + int(round(skipped)), n_pixels=out["n_pixels"] + int(round(n_pixels)))
+        return out
+
+    @property
+    def count(self) -> int:
+        return self._read()["count"]
+
+    def mean(self) -> dict:
+        state = self._read()
+        count = state["count"]
+        return {"rmse": state["rmse"] / count if count else None, "mae": state["mae"] / count if count else None,
+                "n_pixels": state["n_pixels"], "n_images": count, "n_skipped": state["n_skipped"]}
+
+    def state_dict(self) -> dict:
+        state = self._read()
+        sums = {key: 0.0 for key in METRIC_KEYS}
+        sums.update(rmse=state["rmse"], mae=state["mae"])
+        return {"sums": sums, "n_pixels": state["n_pixels"], "count": state["count"], "n_skipped": state["n_skipped"]}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self._sums = None
+        self._restored = {"rmse": float(state["sums"].get("rmse", 0.0)), "mae": float(state["sums"].get("mae", 0.0)),
+                          "count": int(state["count"]), "n_skipped": int(state["n_skipped"]),
+                          "n_pixels": int(state["n_pixels"])}
+
+
 def format_metrics_table(dict_or_rows, keys: Sequence[str] | None = None, *,
                          markdown: bool = False, digits: int = 4) -> str:
     """Render metrics as a text table (or a markdown table), one row per result.

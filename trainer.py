@@ -39,7 +39,7 @@ import options
 import visualize
 from averaging import WeightAverage
 from evaluate import evaluate_loader, flatten_results, gt_title, run_evaluate
-from metrics import METRIC_KEYS, MetricAccumulator, is_better
+from metrics import METRIC_KEYS, TrainingMetrics, is_better
 from model import DepthCompletionNet, count_parameters
 from wiring import (FREE_NETWORK_OPTIONS, NETWORK_OPTIONS, DataError, InputError, ReadErrors, amp_settings,
                     autocast, build_criterion, build_dataset, check_network_options, configure_backends,
@@ -57,30 +57,45 @@ def count_static_pairs(batch: Mapping[str, Any]) -> torch.Tensor:
     """(static pairs, nearby-frame pairs) of a batch as a float64 2-vector; zeros without nearby frames.
 
     ``pose_static`` / ``pose_static2``: N bool, True where the PnP translation was below
-    --static-translation (the car stood still; that pair gets no photometric loss).
+    --static-translation (the car stood still; that pair gets no photometric loss). Counted on the loader's
+    CPU batch, without reading a value: no host synchronisation.
     """
     counts = torch.zeros(2, dtype=torch.float64)
     for key in ("pose_static", "pose_static2"):
         if key in batch:
             flags = torch.as_tensor(batch[key]).reshape(-1)
-            counts += torch.tensor([float(flags.sum()), float(flags.numel())], dtype=torch.float64)
+            counts += torch.stack([flags.sum().to(torch.float64), torch.tensor(flags.numel(), dtype=torch.float64)])
     return counts
 
 
 class RunningMeans:
-    """Means of named floats over the steps of an epoch."""
+    """Means of named values over the steps of an epoch. A value may be a float or a 0-dim tensor: tensors
+    are summed where they are (on the GPU: no host synchronisation per step) and read by ``means`` and
+    ``state_dict``; non-finite values are left out either way."""
 
     def __init__(self):
         self.sums, self.counts = defaultdict(float), defaultdict(int)
 
-    def update(self, values: Mapping[str, float]) -> None:
+    def update(self, values: Mapping[str, float | torch.Tensor]) -> None:
         for key, value in values.items():
-            if value is not None and math.isfinite(value):
+            if value is None:
+                continue
+            if isinstance(value, torch.Tensor):
+                finite = torch.isfinite(value)
+                self.sums[key] = self.sums[key] + torch.where(finite, value.double(), 0.0)
+                self.counts[key] = self.counts[key] + finite.to(torch.int64)
+            elif math.isfinite(value):
                 self.sums[key] += value
                 self.counts[key] += 1
 
+    def read(self) -> tuple[dict[str, float], dict[str, int]]:
+        """(sums, counts) as Python numbers (one read of each device value)."""
+        return ({key: float(value) for key, value in self.sums.items()},
+                {key: int(value) for key, value in self.counts.items()})
+
     def means(self) -> dict[str, float]:
-        return {key: self.sums[key] / self.counts[key] for key in self.sums if self.counts[key]}
+        sums, counts = self.read()
+        return {key: sums[key] / counts[key] for key in sums if counts.get(key)}
 
 
 # The running means of a training step: the criterion's parts and the step's timings (trainer.run_epoch).
@@ -97,10 +112,11 @@ class EpochProgress:
     def __init__(self):
         self.means, self.n_samples, self.seconds = RunningMeans(), 0, 0.0
         self.pair_counts = torch.zeros(2, dtype=torch.float64)  # static pairs, nearby-frame pairs
-        self.metrics = MetricAccumulator()
+        self.metrics = TrainingMetrics()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"sums": dict(self.means.sums), "counts": dict(self.means.counts), "n_samples": self.n_samples,
+        sums, counts = self.means.read()
+        return {"sums": sums, "counts": counts, "n_samples": self.n_samples,
                 "seconds": self.seconds, "pair_counts": self.pair_counts.clone(),
                 "metrics": self.metrics.state_dict()}
 
@@ -108,8 +124,9 @@ class EpochProgress:
         """The additive parts (loss / timing sums and counts, samples, pairs, train metric sums) as one vector,
         summed over the processes of torchrun by ``Trainer.combined_progress``."""
         metrics = self.metrics.state_dict()
-        return ([self.means.sums.get(key, 0.0) for key in MEAN_KEYS] +
-                [float(self.means.counts.get(key, 0)) for key in MEAN_KEYS] + [float(self.n_samples)] +
+        sums, counts = self.means.read()
+        return ([sums.get(key, 0.0) for key in MEAN_KEYS] +
+                [float(counts.get(key, 0)) for key in MEAN_KEYS] + [float(self.n_samples)] +
                 self.pair_counts.tolist() + [metrics["sums"][key] for key in METRIC_KEYS] +
                 [float(metrics["n_pixels"]), float(metrics["count"]), float(metrics["n_skipped"])])
 
@@ -441,6 +458,7 @@ class Trainer:
         t_ready = time.perf_counter()
         for index, batch in enumerate(ReadErrors(bar, "training sample")):
             t_data = time.perf_counter() - t_ready
+            pair_counts = count_static_pairs(batch)  # on the loader's CPU tensors
             batch = to_device(batch, self.device, self.args.channels_last, non_blocking=self.args.pin_memory)
             pred, total, parts = self.process_batch(batch)
             stepped = self.optimise(total)
@@ -448,7 +466,7 @@ class Trainer:
             self.batch_in_epoch += 1
             self.global_step += 1
             progress.n_samples += len(batch["name"])
-            progress.pair_counts += count_static_pairs(batch)
+            progress.pair_counts += pair_counts
             if stepped:
                 progress.means.update({**parts, "time_data": t_data, "time_compute": t_compute})
                 if "gt" in batch:
@@ -527,12 +545,15 @@ class Trainer:
 
     def optimise(self, total: torch.Tensor) -> bool:
         """Backward + Adam step; a non-finite loss (on any process) skips the step. Returns True if stepped."""
-        finite = bool(torch.isfinite(total.detach()))
         stop = bool(self.stop is not None and self.stop.requested)
-        if self.ctx.distributed:  # every process must skip together, and stop together
-            flags = self.comm_tensor("step_flags", [float(not finite), float(stop)])
+        if self.ctx.distributed:  # every process must skip together, and stop together: one read of both
+            flags = self.comm_tensor("step_flags", [0.0, float(stop)])
+            flags[0] = (~torch.isfinite(total.detach())).to(flags.dtype)
             dist.all_reduce(flags, op=dist.ReduceOp.MAX)
-            finite, stop = flags[0].item() == 0, flags[1].item() > 0
+            nonfinite, stop_flag = flags.tolist()
+            finite, stop = nonfinite == 0, stop_flag > 0
+        else:
+            finite = bool(torch.isfinite(total.detach()))  # the step's one read before the update
         self.stop_now = stop
         self.optimizer.zero_grad(set_to_none=True)
         if not finite:

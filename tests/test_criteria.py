@@ -363,6 +363,7 @@ def test_drop_loss_dropped_scores_the_hidden_points_and_masks_the_photometric_te
     assert pred.grad[0, 0, HEIGHT // 2:].abs().sum() == 0  # the band ends where the whole scan begins
     assert pred.grad[0, 0, : HEIGHT // 2 - 2].abs().sum() > 0
     total, parts = loss(depth_map(PLANE_Z, requires_grad=True), {**batch, "d_hidden": hidden})
+    parts = {key: value.item() for key, value in parts.items()}
     assert parts["depth"] > 0 and math.isfinite(total.item())
 
 
@@ -404,10 +405,13 @@ def test_depth_only_modes_use_their_target(criterion, reference):
     pred = depth_map(PLANE_Z, requires_grad=True)
     minimal = {"gt": batch["gt"]}  # no photometric keys needed
     total, parts = DepthCompletionLoss("dense", criterion)(pred, minimal)
+    assert all(value.dim() == 0 and not value.requires_grad for value in parts.values())
+    parts = {key: value.item() for key, value in parts.items()}
     assert parts["depth"] == pytest.approx(reference(pred, batch["gt"]).item()) and parts["depth"] > 0
     assert parts["photo"] == parts["smooth"] == 0 and parts["total"] == pytest.approx(parts["depth"])
     total.backward()
     _, parts = DepthCompletionLoss("sparse", criterion)(pred, {"d": batch["d"]})
+    parts = {key: value.item() for key, value in parts.items()}
     assert parts["depth"] == pytest.approx(reference(pred, batch["d"]).item())
     assert parts["depth"] != pytest.approx(reference(pred, batch["gt"]).item())
 
@@ -417,6 +421,7 @@ def test_photo_mode_uses_photometric_over_all_pixels_and_smoothness():
     pred = depth_map(12.0) + 0.001 * torch.arange(WIDTH, dtype=DT) ** 2
     pred.requires_grad_(True)
     total, parts = DepthCompletionLoss("photo", w_photo=0.2, w_smooth=0.3)(pred, batch)
+    parts = {key: value.item() for key, value in parts.items()}
     expected_photo = photo(PhotometricLoss(), batch, pred).item()
     expected_smooth = SmoothnessLoss()(pred).item()
     assert parts["depth"] == 0
@@ -432,6 +437,7 @@ def test_mixed_modes_mask_photometric_to_pixels_without_depth(mode, key):
     batch = full_batch()
     pred = depth_map(12.0, requires_grad=True)
     total, parts = DepthCompletionLoss(mode)(pred, batch)
+    parts = {name: value.item() for name, value in parts.items()}
     assert parts["depth"] == pytest.approx(MaskedMSELoss()(pred, batch[key]).item())
     masked = photo(PhotometricLoss(), batch, pred, mask=batch[key] <= 0).item()
     assert parts["photo"] == pytest.approx(masked)

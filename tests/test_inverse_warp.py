@@ -410,3 +410,21 @@ def test_parallax_px_is_the_translations_share_of_the_motion_per_pixel():
     moved, kept = RX + np.array([0.0, 0.0, -2.0]), RX
     expected = 100 * np.hypot(*(moved[:2] / moved[2] - kept[:2] / kept[2]))
     assert parallax_px(depth, turned, K)[0, 0, 0, 40].item() == pytest.approx(expected)
+
+
+def test_the_closed_form_inverse_of_the_intrinsics_equals_linalg_inv(monkeypatch):
+    """On an accelerator K^-1 is computed in closed form (no wait for the GPU); faked here with a tensor whose
+    device type says cuda."""
+    from inverse_warp import invert_intrinsics
+    K = torch.tensor([[[721.5, 0.3, 609.6], [0.0, 718.9, 172.9], [0.0, 0.0, 1.0]],
+                      [[360.0, 0.0, 161.5], [0.0, 350.0, 47.5], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    expected = torch.linalg.inv(K)
+
+    class FakeDevice:
+        type = "cuda"
+
+    monkeypatch.setattr(torch.Tensor, "device", property(lambda self: FakeDevice()))
+    closed = invert_intrinsics(K)
+    monkeypatch.undo()
+    assert torch.allclose(closed, expected, rtol=1e-12, atol=1e-15)
+    assert torch.equal(invert_intrinsics(K), expected)  # the CPU: linalg.inv itself

@@ -242,7 +242,7 @@ def test_loss_decreases_on_a_fixed_batch(mode, tiny_root, tmp_path):
     for _ in range(8):
         _, total, parts = trainer.process_batch(batch)
         assert trainer.optimise(total)
-        losses.append(parts["total"])
+        losses.append(parts["total"].item())
     assert all(math.isfinite(v) for v in losses)
     assert min(losses[-2:]) < 0.9 * losses[0], losses
     assert trainer.global_step == 0  # only run_epoch advances the position
