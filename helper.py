@@ -598,10 +598,14 @@ class EpochDataset(Dataset):
 
 
 def worker_init(worker_id: int) -> None:
-    """DataLoader workers ignore Ctrl-C (the main process handles it and saves a checkpoint) and
-    seed numpy from their torch seed."""
+    """DataLoader workers ignore Ctrl-C (the main process handles it and saves a checkpoint), seed numpy from
+    their torch seed, and run OpenCV on one thread (torch's DataLoader already does so for torch: the workers
+    are the parallelism, and each of them spawning a thread per core oversubscribes the machine that feeds
+    the GPU)."""
+    import cv2
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     np.random.seed(torch.initial_seed() % 2 ** 32)
+    cv2.setNumThreads(1)
 
 
 class GracefulInterrupt:

@@ -343,8 +343,10 @@ def _add_speed_options(group) -> None:
                             "where bf16 is unsupported) on CUDA")
     group.add_argument("--channels-last", action="store_true", help="channels-last memory format")
     group.add_argument("--compile", action="store_true", help="torch.compile the network")
-    group.add_argument("--persistent-workers", action="store_true", help="keep loader workers alive")
-    group.add_argument("--pin-memory", action="store_true", help="pinned host memory (CUDA)")
+    group.add_argument("--persistent-workers", action="store_true",
+                       help="keep loader workers alive between epochs (always on CUDA)")
+    group.add_argument("--pin-memory", action="store_true", help="pinned host memory (always on CUDA; no effect "
+                                                                 "on the CPU)")
     group.add_argument("--threads", type=int, default=None,
                        help="CPU threads of torch per process (default: torch's; 1 helps on busy machines)")
 

@@ -95,8 +95,8 @@ def stereo_targets(rgb: torch.Tensor, rgb_other: torch.Tensor, sparse: torch.Ten
 def _view_targets(rgb, rgb_other, sparse, K, T_cur_to_other, settings, scaffold):
     """(target, fill, picked-pixel mask, LiDAR-target mask) of ``stereo_targets``, each ``N x 1 x H x W``."""
     n_batch = rgb.shape[0]
-    K = torch.as_tensor(K, dtype=torch.float32).expand(n_batch, 3, 3)
-    T = torch.as_tensor(T_cur_to_other, dtype=torch.float32).expand(n_batch, 4, 4)
+    K = torch.as_tensor(K, dtype=torch.float32, device=rgb.device).expand(n_batch, 3, 3)
+    T = torch.as_tensor(T_cur_to_other, dtype=torch.float32, device=rgb.device).expand(n_batch, 4, 4)
     rgb, rgb_other, sparse = rgb.float(), rgb_other.float(), sparse.float()
     fill = scaffold_fill(sparse, scaffold)
     candidates = local_candidates(sparse, fill)  # N x 7 x H x W, candidate 0 = the fill
@@ -144,8 +144,8 @@ def left_right_agree(depth: torch.Tensor, depth_other: torch.Tensor, K: torch.Te
     pixel of the other camera, on a ``depth_other`` within ``tolerance`` (relative) of its own depth there.
     ``K`` ``N x 3 x 3`` or 3 x 3, ``T_cur_to_other`` ``N x 4 x 4`` or 4 x 4."""
     n_batch, _, height, width = depth.shape
-    K = torch.as_tensor(K, dtype=depth.dtype).expand(n_batch, 3, 3)
-    T_cur_to_other = torch.as_tensor(T_cur_to_other, dtype=depth.dtype).expand(n_batch, 4, 4)
+    K = torch.as_tensor(K, dtype=depth.dtype, device=depth.device).expand(n_batch, 3, 3)
+    T_cur_to_other = torch.as_tensor(T_cur_to_other, dtype=depth.dtype, device=depth.device).expand(n_batch, 4, 4)
     pixels, z = project(transform_points(backproject(depth, K), T_cur_to_other), K)
     u, v = pixels[:, :1].round().long(), pixels[:, 1:].round().long()
     inside = (depth > 0) & (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
@@ -171,8 +171,8 @@ def stereo_pair_targets(rgb: tuple[torch.Tensor, torch.Tensor], sparse: tuple[to
         "lr_rejected": the picks the left-right check removed).
     """
     n_batch = rgb[0].shape[0]
-    K = torch.as_tensor(K, dtype=torch.float32).expand(n_batch, 3, 3)
-    T = torch.as_tensor(T_first_to_second, dtype=torch.float32).expand(n_batch, 4, 4)
+    K = torch.as_tensor(K, dtype=torch.float32, device=rgb[0].device).expand(n_batch, 3, 3)
+    T = torch.as_tensor(T_first_to_second, dtype=torch.float32, device=rgb[0].device).expand(n_batch, 4, 4)
     poses = (T, torch.linalg.inv(T))
     views = [_view_targets(rgb[i], rgb[1 - i], sparse[i], K, poses[i], settings, scaffold) for i in (0, 1)]
     out = []

@@ -459,7 +459,7 @@ class Trainer:
         for index, batch in enumerate(ReadErrors(bar, "training sample")):
             t_data = time.perf_counter() - t_ready
             pair_counts = count_static_pairs(batch)  # on the loader's CPU tensors
-            batch = to_device(batch, self.device, self.args.channels_last, non_blocking=self.args.pin_memory)
+            batch = to_device(batch, self.device, self.args.channels_last, non_blocking=self.device.type == "cuda")
             pred, total, parts = self.process_batch(batch)
             stepped = self.optimise(total)
             t_compute = time.perf_counter() - t_ready - t_data

@@ -415,10 +415,12 @@ def load_model(path: Path, device: torch.device) -> tuple[DepthCompletionNet, di
 
 def make_loader(dataset, batch_size: int, args: Namespace, device: torch.device, sampler=None,
                 shuffle: bool = False) -> DataLoader:
-    workers = args.workers
+    """The loader of ``dataset``; on CUDA with pinned host memory and (with workers) workers kept from epoch to
+    epoch by default, so that the copy to the GPU overlaps the step (``to_device(..., non_blocking=True)``)."""
+    workers, cuda = args.workers, device.type == "cuda"
     return DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=shuffle if sampler is None else False,
-                      num_workers=workers, pin_memory=args.pin_memory and device.type == "cuda",
-                      persistent_workers=args.persistent_workers and workers > 0,
+                      num_workers=workers, pin_memory=cuda,
+                      persistent_workers=(args.persistent_workers or cuda) and workers > 0,
                       worker_init_fn=helper.worker_init if workers > 0 else None)
 
 
