@@ -598,14 +598,11 @@ class EpochDataset(Dataset):
 
 
 def worker_init(worker_id: int) -> None:
-    """DataLoader workers ignore Ctrl-C (the main process handles it and saves a checkpoint), seed numpy from
-    their torch seed, and run OpenCV on one thread (torch's DataLoader already does so for torch: the workers
-    are the parallelism, and each of them spawning a thread per core oversubscribes the machine that feeds
-    the GPU)."""
-    import cv2
+    """DataLoader workers ignore Ctrl-C (the main process handles it and saves a checkpoint) and
+    seed numpy from their torch seed. (OpenCV's thread count is not touched here: changing it in a forked
+    worker whose parent's OpenCV pool is running deadlocks the worker.)"""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     np.random.seed(torch.initial_seed() % 2 ** 32)
-    cv2.setNumThreads(1)
 
 
 class GracefulInterrupt:
