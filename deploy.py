@@ -16,16 +16,17 @@ import torch
 
 from dataloaders.transforms import GREY_WEIGHTS
 from model import DepthCompletionNet
-from scaffold import keep_lidar_depths, scaffold_fill
+from scaffold import keep_lidar_depths
 
 
 class DeployedNet(torch.nn.Module):
-    """``net`` (eval mode) with its scaffold computed in torch; ``keep_lidar``: the LiDAR's own depth at its
+    """``net`` (eval mode) with its scaffold filled in torch (``net.fill_backend``); ``keep_lidar``: the LiDAR's own depth at its
     pixels (``scaffold.keep_lidar_depths``, as ``--keep-lidar``)."""
 
     def __init__(self, net: DepthCompletionNet, keep_lidar: bool = False):
         super().__init__()
         self.net = net.eval()
+        self.net.fill_backend = "torch"
         self.keep_lidar = bool(keep_lidar)
         self.register_buffer("grey_weights", torch.from_numpy(GREY_WEIGHTS.copy()).view(1, 3, 1, 1), persistent=False)
 
@@ -38,11 +39,7 @@ class DeployedNet(torch.nn.Module):
             batch["rgb"] = rgb
         elif net.modality.startswith("g"):
             batch["g"] = (rgb * self.grey_weights).sum(dim=1, keepdim=True)
-        scaffold = None
-        if net.scaffold != "none":
-            scaffold = scaffold_fill(sparse, net.scaffold, backend="torch")
-        candidates = net.candidates(batch, scaffold)
-        depth = net.scale_output(net.raw_output(batch, scaffold, candidates), scaffold, candidates).float()
+        depth = net(batch).float()
         if self.keep_lidar:
             depth = keep_lidar_depths(depth, sparse.float())
         return depth

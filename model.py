@@ -250,6 +250,10 @@ class DepthCompletionNet(nn.Module):
             outputs the fill exactly).
     """
 
+    # where the scaffold is filled (scaffold.FILL_BACKENDS), not part of the network's config: the deployed module
+    # (deploy.py) sets "torch" on its network, so that the exported program has no OpenCV in it
+    fill_backend = "auto"
+
     def __init__(self, modality: str = "rgbd", layers: int = 34, width: int | None = None,
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
@@ -412,7 +416,7 @@ class DepthCompletionNet(nn.Module):
         """The scaffold of ``batch["d"]``: N x 1 x H x W metres (0 = unfilled), or None without one."""
         if self.scaffold == "none":
             return None
-        return scaffold_fill(batch["d"], self.scaffold)
+        return scaffold_fill(batch["d"], self.scaffold, backend=self.fill_backend)
 
     def base(self, scaffold: torch.Tensor) -> torch.Tensor:
         """The scaffold (N x 1 x H x W metres) with its empty pixels at ``scaffold_floor``."""

@@ -169,14 +169,12 @@ def classical_fill(sparse: np.ndarray, method: str, keep_lidar: bool = False) ->
 def lidar_rows(sparse: np.ndarray) -> np.ndarray:
     """The validity mask of ``<stem>_valid.png``: H x W bool, True on every pixel whose row is at or below
     the topmost image row holding at least one LiDAR point (depth > 0) of ``sparse`` (H x W metres), False
-    on the rows above it (there the depth is extrapolated upwards: no measurement lies above those rows;
-    ~20 % of a KITTI frame). Whole rows only: it says nothing about holes between the LiDAR's rows or the
-    columns beside it. All False for a frame without any point."""
-    has_point = (np.asarray(sparse) > 0).any(axis=1)
-    valid = np.zeros(sparse.shape, bool)
-    if has_point.any():
-        valid[int(np.argmax(has_point)):] = True
-    return valid
+    on the rows above it (``criteria.rows_above_lidar``: there the depth is extrapolated upwards; 20-34 % of a
+    KITTI frame). Whole rows only: it says nothing about holes between the LiDAR's rows or the columns beside
+    it. All False for a frame without any point."""
+    from criteria import rows_above_lidar
+    d = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None]
+    return ~rows_above_lidar(d)[0, 0].numpy()
 
 
 def predict_sample(net: DepthCompletionNet, rgb: np.ndarray | None, sparse: np.ndarray | None,

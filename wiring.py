@@ -54,7 +54,7 @@ def configure_backends(device: torch.device, deterministic: bool) -> None:
 def wanted_cuda(args: Namespace) -> bool:
     """--device (auto / cpu / cuda) on this machine; InputError for cuda without CUDA."""
     try:
-        return helper.cuda_wanted(getattr(args, "device", "cpu" if args.cpu else "auto"))
+        return helper.cuda_wanted(args.device)
     except ValueError as exc:
         raise InputError(str(exc)) from None
 

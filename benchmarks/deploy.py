@@ -28,13 +28,14 @@ CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 def deploy_section(args, log: Callable[[str], None]) -> dict[str, Any]:
     from deploy import example_inputs, export_program, load_deployed
     from scaffold import scaffold_fill
+    from wiring import load_model
     threads = (args.threads,) if args.threads else (1, 2)
     rgb, sparse = _frame(args.height, args.width, example_inputs)
     results: dict[str, Any] = {"size": f"{args.height} x {args.width}", "threads": list(threads), "checkpoints": {}}
     saved_threads = torch.get_num_threads()
     for checkpoint in sorted(CHECKPOINTS.glob("*.pth")):
-        module = load_deployed(checkpoint)
-        net = module.net
+        module = load_deployed(checkpoint)  # its network fills in torch: the eager case loads its own
+        net, _ = load_model(checkpoint, torch.device("cpu"))
         batch = {key: value for key, value in (("rgb", rgb), ("d", sparse)) if key in net.modality}
         log(f"  {checkpoint.name}: exporting ...")
         program = export_program(module).module()

@@ -6,15 +6,14 @@ run by worker processes in a real run) and torch's internals (Adam's CPU step co
 scaffold is filled in torch, as on a GPU (on the CPU the default is OpenCV, image by image)."""
 from __future__ import annotations
 
-import functools
 import traceback
 
 import pytest
 import torch
 
 import helper
+import model
 import options
-import scaffold
 from tests.test_main import tiny_args, tiny_root  # noqa: F401  (the session's tiny set)
 from trainer import Trainer
 
@@ -77,7 +76,7 @@ def reads_per_step(args, monkeypatch) -> list[list[str]]:
                       "--photo-min-reproj", "--photo-automask", "--drop-input-points", "0.5", "--drop-loss", "dropped"]),
 ])
 def test_a_training_step_reads_the_host_at_most_twice(mode, extra, tiny_root, tmp_path, monkeypatch):
-    monkeypatch.setattr("model.scaffold_fill", functools.partial(scaffold.scaffold_fill, backend="torch"))
+    monkeypatch.setattr(model.DepthCompletionNet, "fill_backend", "torch")  # as on a GPU
     args = options.parse_args(tiny_args(tiny_root, tmp_path / "r", "-m", mode, "-i", "rgbd", "-b", "1", "--width",
                                         "8", "--max-train-samples", "5", "--epochs", "1", "-p", "1000",
                                         "--no-tensorboard", *extra))
