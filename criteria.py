@@ -117,6 +117,24 @@ class MaskedBerHuLoss(nn.Module):
         return _masked_mean(berhu, mask)
 
 
+class MaskedLogL1Loss(nn.Module):
+    """Mean of ``|log pred - log target|`` over the pixels where ``target > 0`` (a relative error: a 10 %
+    miss weighs the same at 5 m and at 80 m, so the far points seen through gaps, which a LiDAR target holds
+    and the image does not show, do not outweigh the near field as they do in metres)."""
+
+    def __init__(self, min_depth_m: float = 1e-3):
+        super().__init__()
+        self.min_depth_m = float(min_depth_m)
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """pred, target: ``N x 1 x H x W`` metres (pred clamped to ``min_depth_m`` before the log). Returns a scalar."""
+        _check_same_shape(pred, target)
+        mask = (target > 0).detach()
+        safe_target = torch.where(mask, target, torch.ones_like(target))
+        error = torch.log(pred.clamp(min=self.min_depth_m)) - torch.log(safe_target)
+        return _masked_mean(torch.where(mask, error, torch.zeros_like(error)).abs(), mask)
+
+
 PHOTO_REGIONS = ("all", "above-lidar")
 
 
@@ -456,7 +474,7 @@ class DepthCompletionLoss(nn.Module):
         super().__init__()
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; valid modes: {', '.join(TRAIN_MODES)}")
-        criteria = {"l2": MaskedMSELoss, "l1": MaskedL1Loss, "berhu": MaskedBerHuLoss}
+        criteria = {"l2": MaskedMSELoss, "l1": MaskedL1Loss, "berhu": MaskedBerHuLoss, "l1log": MaskedLogL1Loss}
         if criterion not in criteria:
             raise ValueError(f"unknown criterion {criterion!r}; valid: {', '.join(criteria)}")
         if smooth not in SMOOTHNESS_KINDS:

@@ -104,13 +104,15 @@ def gt_title(gt_kind: str | None, holdout_fraction: float | None = None) -> str:
 
 
 
-BASELINES = ("nearest", "ip_basic")  # scaffold.py's fills, under their table names
+BASELINES = ("nearest", "ip_basic", "scan_lines")  # scaffold.py's fills, under their table names
+BASELINE_SCAFFOLDS = {"nearest": "nearest", "ip_basic": "ipbasic", "scan_lines": "lines"}
 
 
 def baseline_fill(batch: Mapping[str, Any], name: str) -> torch.Tensor:
-    """A classical fill of the input LiDAR ("nearest" or "ip_basic", as the scaffolds): N x 1 x H x W metres (CPU)."""
+    """A classical fill of the input LiDAR ("nearest", "ip_basic" or "scan_lines", as the scaffolds):
+    N x 1 x H x W metres (CPU)."""
     from scaffold import scaffold_fill
-    return scaffold_fill(batch["d"].cpu(), {"nearest": "nearest", "ip_basic": "ipbasic"}[name])
+    return scaffold_fill(batch["d"].cpu(), BASELINE_SCAFFOLDS[name])
 
 
 

@@ -239,7 +239,7 @@ class DepthCompletionNet(nn.Module):
             untrained network predicts about this depth everywhere. 0 (the reference) starts at 0 m:
             Adam then moves the output by only about ``output_scale x lr`` metres per step, which
             costs a short run its first tens of steps just to reach the scene's depth range.
-        scaffold: "none" (the paper's network), "nearest" or "ipbasic" (beyond the paper;
+        scaffold: "none" (the paper's network), "nearest", "ipbasic" or "lines" (beyond the paper;
             ``scaffold.py``): the fill of the input LiDAR is a second channel of the depth branch and
             the output is ``fill x exp(r)`` with the final conv ``r`` initialised to zero, so the
             untrained network outputs the fill exactly; ``output_scale`` and ``init_depth`` are then

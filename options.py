@@ -217,8 +217,8 @@ def _add_model_options(group) -> None:
                             "reference's init; auto = the median input LiDAR depth of 16 training samples. "
                             "Short runs reach the scene's depth range in a few steps instead of tens")
     group.add_argument("--scaffold", default="none", choices=SCAFFOLDS,
-                       help="beyond the paper: refine a classical fill of the input LiDAR (nearest or "
-                            "ipbasic): the fill is a second depth input and the output is fill x exp(r), "
+                       help="beyond the paper: refine a classical fill of the input LiDAR (nearest, "
+                            "ipbasic or lines, the scan-line fill for sparse LiDARs): the fill is a second depth input and the output is fill x exp(r), "
                             "r initialised to 0 (the untrained network outputs the fill); none = the paper")
     group.add_argument("--scaffold-head", default="residual", choices=SCAFFOLD_HEADS,
                        help="with --scaffold: residual = fill x exp(r); select = the network also blends the "
@@ -286,9 +286,10 @@ def _add_training_options(group) -> None:
 
 
 def _add_loss_options(group) -> None:
-    group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2", "berhu"),
-                       help="depth loss (dense / sparse modes): l2 (the paper), l1, or berhu (L1 below 1 m of "
-                            "error, L2 beyond: MAE and RMSE both count)")
+    group.add_argument("-c", "--criterion", default="l2", choices=("l1", "l2", "berhu", "l1log"),
+                       help="depth loss (dense / sparse modes): l2 (the paper), l1, berhu (L1 below 1 m of "
+                            "error, L2 beyond: MAE and RMSE both count), or l1log (L1 of the log depths: a "
+                            "relative error, so far see-through LiDAR targets do not outweigh the near field)")
     group.add_argument("--w-photo", type=float, default=0.1,
                        help="photometric loss weight (beta1; the paper's 0.1; with --scaffold the quick start "
                             "uses 10: docs/photometric_term.md)")
@@ -302,6 +303,13 @@ def _add_loss_options(group) -> None:
                             "network input while the depth loss still scores them, so sparse-depth supervision "
                             "teaches interpolation instead of copying (beyond the paper; default 0 = off, or the "
                             "--loss-preset's)")
+    group.add_argument("--thin-beams", type=int, nargs="+", default=None, metavar="K",
+                       help="training only, -m sparse / sparse+photo: each sample's input keeps K of the LiDAR's "
+                            "scan lines (K drawn per sample from the list, evenly spaced, a random phase) and the "
+                            "depth loss scores the points of the scan lines it drops: the network learns to "
+                            "complete a K-beam scan from the LiDAR itself, without GT (beyond the paper; beam "
+                            "index: the synthetic set's, else from each point's elevation; K = all of the "
+                            "sensor's lines hides a random quarter of the points instead)")
     group.add_argument("--drop-input-sampling", default="fixed", choices=("fixed", "uniform"),
                        help="with --drop-input-points F: hide the fraction F of every sample's points (fixed), or "
                             "a fraction drawn per sample uniformly from [0, F) (uniform: the network also learns "
@@ -416,9 +424,10 @@ def _add_eval_options(group) -> None:
                        help="with --predict: add a colour bar labelled in metres below each <stem>_depth_color.png "
                             "(the per-epoch comparison images always have one)")
     # "network" or one of evaluate.BASELINES (duplicated so that --help needs no torch import)
-    group.add_argument("--method", default="network", choices=("network", "nearest", "ip_basic"),
+    group.add_argument("--method", default="network", choices=("network", "nearest", "ip_basic", "scan_lines"),
                        help="with --predict: what completes --sparse: the checkpoint's network, or a classical fill "
-                            "of the LiDAR alone (nearest neighbour, IP-Basic: the fills of --baselines), which takes "
+                            "of the LiDAR alone (nearest neighbour, IP-Basic, the scan-line fill: the fills of "
+                            "--baselines), which takes "
                             "no CKPT and uses --rgb, if given, for the colours only")
     group.add_argument("--zero-above-lidar", action="store_true",
                        help="with --predict: depth 0 (KITTI's 'no depth') in <stem>_depth.png, and no .ply points, "
@@ -714,6 +723,13 @@ def _check_ranges(args: argparse.Namespace) -> None:
                              "none are hidden: give --drop-input-points F > 0")
         if args.drop_input_sampling != "fixed" and args.drop_input_points == 0:
             raise ValueError(f"--drop-input-sampling {args.drop_input_sampling} needs --drop-input-points F > 0")
+        if args.thin_beams and args.train_mode not in ("sparse", "sparse+photo"):
+            raise ValueError(f"--thin-beams scores the scan lines it drops: it needs -m sparse or sparse+photo, "
+                             f"not -m {args.train_mode}")
+        if args.thin_beams and args.drop_input_points > 0:
+            raise ValueError("--thin-beams and --drop-input-points both choose the hidden LiDAR points: give one")
+    if args.thin_beams and min(args.thin_beams) < 1:
+        raise ValueError(f"--thin-beams counts must be >= 1, got {' '.join(map(str, args.thin_beams))}")
     if not args.photo_min_parallax >= 0:
         raise ValueError(f"--photo-min-parallax must be >= 0 pixels, got {args.photo_min_parallax}")
     if args.photo_automask_region != "all" and not args.photo_automask:

@@ -150,7 +150,8 @@ def describe_checkpoint(path: Path, state: dict, config: dict) -> str:
 
 # --method nearest / ip_basic: evaluate.baseline_fill (the --baselines fills) and what it runs
 CLASSICAL_METHODS = {"nearest": "nearest-neighbour fill of the LiDAR",
-                     "ip_basic": "IP-Basic fast: 5 x 5 diamond dilation, extension to the top, Gaussian blur"}
+                     "ip_basic": "IP-Basic fast: 5 x 5 diamond dilation, extension to the top, Gaussian blur",
+                     "scan_lines": "scan-line fill: see-through points dropped, lines joined, linear between lines"}
 
 
 def classical_fill(sparse: np.ndarray, method: str, keep_lidar: bool = False) -> np.ndarray:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SCAFFOLDS = ("none", "nearest", "ipbasic")
+SCAFFOLDS = ("none", "nearest", "ipbasic", "lines")
 
 
 def fill_numpy(depth: np.ndarray, kind: str) -> np.ndarray:
@@ -31,6 +31,9 @@ def fill_numpy(depth: np.ndarray, kind: str) -> np.ndarray:
     if kind == "ipbasic":
         from baselines.ip_basic import ip_basic_fill
         return ip_basic_fill(depth)
+    if kind == "lines":
+        from baselines.scan_lines import scan_line_fill
+        return scan_line_fill(depth)
     raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
 
 
@@ -42,8 +45,8 @@ def scaffold_fill(sparse, kind: str, backend: str = "auto"):
 
     Args:
         sparse: N x 1 x H x W sparse depth, metres (0 = no point), any device and float dtype.
-        kind: "nearest" or "ipbasic" (``baselines``: nearest-neighbour fill, IP-Basic fast with
-            extrapolation to the top and Gaussian blur).
+        kind: "nearest", "ipbasic" or "lines" (``baselines``: nearest-neighbour fill, IP-Basic fast with
+            extrapolation to the top and Gaussian blur, the scan-line fill).
         backend: "opencv" (``baselines.nearest`` / ``baselines.ip_basic`` on the CPU, image by image: every
             figure of this project), "torch" (``baselines.torch_fill``: batched, on ``sparse``'s device, traceable
             by torch.export; equal to OpenCV's within 1 cm on >= 99.9 % of the pixels of real frames), or "auto":
@@ -58,7 +61,8 @@ def scaffold_fill(sparse, kind: str, backend: str = "auto"):
         raise ValueError(f"backend must be one of {FILL_BACKENDS}, got {backend!r}")
     if backend == "torch" or (backend == "auto" and sparse.device.type != "cpu"):
         from baselines import torch_fill
-        fill = {"nearest": torch_fill.nearest_fill_torch, "ipbasic": torch_fill.ip_basic_fill_torch}.get(kind)
+        fill = {"nearest": torch_fill.nearest_fill_torch, "ipbasic": torch_fill.ip_basic_fill_torch,
+                "lines": torch_fill.scan_line_fill_torch}.get(kind)
         if fill is None:
             raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
         return fill(finite_depth(sparse.detach().float()))

@@ -44,7 +44,7 @@ from model import DepthCompletionNet, count_parameters
 from wiring import (FREE_NETWORK_OPTIONS, NETWORK_OPTIONS, DataError, InputError, ReadErrors, amp_settings,
                     autocast, build_criterion, build_dataset, check_network_options, configure_backends,
                     drop_input_points, make_loader, model_inputs, model_kwargs, predict_batch, resolve_data_folder,
-                    seed_everything, to_device)
+                    seed_everything, thin_beams, to_device)
 
 # ============================================================================ training
 
@@ -528,7 +528,10 @@ class Trainer:
     def process_batch(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         """Forward pass (autocast) and losses. Returns (pred N x 1 x H x W metres, total loss, parts)."""
         inputs = targets = batch
-        if self.args.drop_input_points > 0 and self.model.training and "d" in batch:
+        if getattr(self.args, "thin_beams", None) and self.model.training:  # the dropped scan lines are the target
+            inputs = thin_beams(batch, self.args.thin_beams, self.train_set.n_beams_total)
+            targets = {**batch, "d_hidden": inputs["d_hidden"]}
+        elif self.args.drop_input_points > 0 and self.model.training and "d" in batch:
             inputs = drop_input_points(batch, self.args.drop_input_points,
                                        getattr(self.args, "drop_input_sampling", "fixed"))
             if getattr(self.args, "drop_loss", "all") == "dropped":  # the depth loss scores the hidden points only

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from argparse import Namespace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -141,7 +141,7 @@ def loader_config(args: Namespace, split: str, modality: str, data_folder: Path,
                   pose_cache_dir=pose_cache_dir(args, data_folder) if photo else None,
                   require_gt=(args.train_mode.startswith("dense") if train else split != "test_completion"),
                   max_samples=args.max_train_samples if train else args.max_val_samples,
-                  sparsify=args.sparsify,
+                  sparsify=args.sparsify, with_beam=train and bool(getattr(args, "thin_beams", None)),
                   crop_hw=tuple(args.crop) if args.crop and min(args.crop) > 0 and split != "test_completion"
                   else None,
                   train_crop_hw=tuple(args.train_crop) if train and args.train_crop else None)
@@ -398,6 +398,36 @@ def drop_input_points(batch: Mapping[str, Any], fraction: float, sampling: str =
         raise ValueError(f"sampling must be 'fixed' or 'uniform', got {sampling!r}")
     keep = torch.rand(depth.shape, device=depth.device) >= fraction
     return {**batch, "d": torch.where(keep, depth, torch.zeros_like(depth))}
+
+
+ALL_LINES_HIDDEN_SHARE = 0.25  # --thin-beams K >= the sensor's lines: this share of the points is hidden
+
+
+def thin_beams(batch: Mapping[str, Any], counts: Sequence[int], n_beams_total: int,
+               generator: torch.Generator | None = None) -> dict[str, Any]:
+    """A shallow copy of ``batch`` whose "d" keeps, per sample, the points of K evenly spaced scan lines of the
+    sensor's ``n_beams_total`` (K drawn from ``counts``, the lines ``ceil(phase + j * n_beams_total / K)``,
+    a random phase), and whose "d_hidden" marks the points it dropped (the depth loss's target). A K of all
+    the lines keeps them all and hides a random ``ALL_LINES_HIDDEN_SHARE`` of the points instead.
+
+    ``batch["beam"]``: N x 1 x H x W scan-line index (0 = no point, k + 1 = line k); "d": N x 1 x H x W metres.
+    Draws on the batch's device: no host round trip.
+    """
+    depth, beam = batch["d"], batch["beam"].to(torch.int64)
+    n_batch, device = depth.shape[0], depth.device
+    choices = torch.tensor([min(int(k), n_beams_total) for k in counts], device=device)
+    pick = torch.randint(len(counts), (n_batch,), device=device, generator=generator)
+    stride = (n_beams_total / choices[pick].to(torch.float64)).reshape(-1, 1, 1, 1)
+    phase = torch.rand((n_batch, 1, 1, 1), device=device, dtype=torch.float64, generator=generator) * stride
+    # line b is kept when b = ceil(phase + j * stride) (mod n) for some j: when (b - phase) mod stride < 1
+    offset = torch.remainder(torch.remainder((beam - 1).to(torch.float64) - phase, float(n_beams_total)), stride)
+    kept = (beam > 0) & (offset < 1)
+    # K = every line: nothing would be left to score, so a random share of the points is hidden instead
+    all_lines = (choices[pick] >= n_beams_total).reshape(-1, 1, 1, 1)
+    point_kept = torch.rand(depth.shape, device=device, generator=generator) >= ALL_LINES_HIDDEN_SHARE
+    kept = torch.where(all_lines, point_kept, kept)
+    valid = depth > 0
+    return {**batch, "d": torch.where(kept, depth, torch.zeros_like(depth)), "d_hidden": valid & ~kept}
 
 
 def load_model(path: Path, device: torch.device) -> tuple[DepthCompletionNet, dict[str, Any]]:

@@ -52,8 +52,9 @@ import torch
 import torch.nn.functional as F
 
 from baselines.ip_basic import FAR_MARGIN, MAX_DEPTH
+from baselines.scan_lines import EDGE_RATIO, INVERSION_DEPTH, LINE_WIDTH, SEE_THROUGH_M, SEE_THROUGH_WINDOW
 
-__all__ = ["ip_basic_fill_torch", "nearest_fill_torch"]
+__all__ = ["ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch"]
 
 # OpenCV's DIST_L2 / DIST_MASK_5 weights (1, 1.4, 2.1969 pixels) in 16-bit fixed point.
 AXIS, DIAGONAL, KNIGHT = 65536, 91750, 143976
@@ -547,3 +548,58 @@ def ip_basic_fill_torch(sparse: torch.Tensor, *, max_depth: float = MAX_DEPTH) -
     inv = torch.where(filled, numerator / torch.clamp(weight, min=1e-12), 0.0)
     out = torch.where(inv > 0, max_depth - inv, 0.0)
     return out.reshape(batch, 1, height, width)
+
+
+# ----------------------------------------------------------------------------- scan-line fill
+
+def _cummin_rows(x: torch.Tensor) -> torch.Tensor:
+    """Cumulative minimum down the rows of B x H x W int32 ``x`` (``_cummin_last``: also under ONNX)."""
+    return _cummin_last(x.transpose(-1, -2).contiguous()).transpose(-1, -2).contiguous()
+
+
+@torch.no_grad()
+def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
+                         line_width: int = LINE_WIDTH, edge_ratio: float = EDGE_RATIO) -> torch.Tensor:
+    """``baselines.scan_lines.scan_line_fill`` on an N x 1 x H x W batch (metres, 0 = missing), any device.
+
+    Returns N x 1 x H x W float32 metres: equal to the numpy version up to float32 rounding.
+    """
+    _check_input(sparse)
+    if line_width < 1 or line_width % 2 == 0:
+        raise ValueError(f"line_width must be odd and >= 1, got {line_width}")
+    batch, _, height, width = sparse.shape
+    depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
+    valid = depth > 0
+    if see_through_window > 1:  # baselines.scan_lines.remove_see_through
+        nearest = -_box_max(torch.where(valid, -depth, float("-inf")), see_through_window // 2)
+        valid = valid & (depth <= nearest + SEE_THROUGH_M)
+        depth = torch.where(valid, depth, 0.0)
+    inv = torch.where(valid, INVERSION_DEPTH - depth, 0.0)
+    dilated = _window_max_1d(inv, line_width // 2, dim=-1)
+    joined = torch.where(valid, depth, torch.where(dilated > 0, INVERSION_DEPTH - dilated, 0.0))
+    valid = joined > 0
+    rows = torch.arange(height, device=depth.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
+    above = -_cummin_rows(torch.where(valid, -rows, 1))          # nearest valid row at or above, -1 = none
+    below = _cummin_rows(torch.where(valid, rows, height).flip(-2)).flip(-2)  # at or below, H = none
+    has_above, has_below = above >= 0, below < height
+    z_above = torch.where(has_above, torch.gather(joined, 1, above.clamp(0, height - 1).long()), 0.0)
+    z_below = torch.where(has_below, torch.gather(joined, 1, below.clamp(0, height - 1).long()), 0.0)
+    gap = torch.clamp(below - above, min=1).to(torch.float32)
+    t = torch.clamp((rows - above).to(torch.float32) / gap, 0.0, 1.0)
+    if edge_ratio == float("inf"):
+        same_surface = torch.ones_like(valid)
+    else:
+        same_surface = torch.maximum(z_above, z_below) <= (1.0 + edge_ratio) * torch.minimum(z_above, z_below)
+    nearer_line = torch.where(t <= 0.5, z_above, z_below)
+    between = torch.where(same_surface, (1.0 - t) * z_above + t * z_below, nearer_line)
+    out = torch.where(has_above & has_below, between, torch.where(has_above, z_above, z_below))
+    out = torch.where(valid, joined, out)
+    # columns no line reaches: the nearest filled column's depth, row by row (left on a tie)
+    filled = out > 0
+    cols = torch.arange(width, device=depth.device, dtype=torch.int32).reshape(1, 1, -1).expand_as(out)
+    left = -_cummin_last(torch.where(filled, -cols, 1))
+    right = _cummin_last(torch.where(filled, cols, width).flip(-1)).flip(-1)
+    use_left = (left >= 0) & ((right >= width) | (cols - left <= right - cols))
+    nearest = torch.where(use_left, torch.gather(out, 2, left.clamp(0, width - 1).long()),
+                          torch.gather(out, 2, right.clamp(0, width - 1).long()))
+    return torch.where(filled, out, nearest).reshape(batch, 1, height, width)

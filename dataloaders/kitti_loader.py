@@ -84,7 +84,8 @@ class LoaderConfig:
         cameras: which cameras to list.
         max_samples: None, or keep this many samples, evenly spaced over the sorted list.
         seed: base seed of the per-sample random generator (with epoch and index).
-        with_beam: also return ``beam`` (synthetic set only).
+        with_beam: also return ``beam`` (H x W, 0 = no point, k + 1 = scan line k): the synthetic set's
+            beam-index images, else recovered from the points' elevations (``assign_beams_by_elevation``).
         sparsify: None, or thin the input ``d`` of every sample (dataloaders/sparsify.py):
             ``"beams:K"`` keeps K evenly spaced scan lines, ``"uniform:N"`` N uniform points,
             ``"uniform_match_beams:K"`` as many uniform points as ``beams:K`` keeps in that frame.
@@ -323,11 +324,9 @@ def _attach_synthetic_extras(record: SampleRecord, root: Path, config: LoaderCon
     beam = _synthetic_extra(root, record.drive, "beam_index", record.camera, record.frame)
     if spec is not None and spec.needs_beams and beam.is_file():
         record.beam_path = beam
-    if config.with_beam:
-        beam = _synthetic_extra(root, record.drive, "beam_index", record.camera, record.frame)
+    if config.with_beam and (root / "synthetic_extras").is_dir():  # a real set: from the elevations (__getitem__)
         if not beam.is_file():
-            raise FileNotFoundError(f"with_beam=True but beam index {beam} for {record.sparse_path} is missing "
-                                    "(beam indices exist only for the synthetic set)")
+            raise FileNotFoundError(f"with_beam=True but beam index {beam} for {record.sparse_path} is missing")
         record.beam_path = beam
 
 
@@ -524,6 +523,8 @@ class FrameDataset(Dataset):
         arrays = self._load_arrays(record)
         K = np.asarray(record.K, dtype=np.float64)
         arrays = self._sparsify_input(record, arrays, K)
+        if self.config.with_beam and "beam" not in arrays:  # a real scan: its lasers from the elevations
+            arrays["beam"] = assign_beams_by_elevation(arrays["d"], K, self._lidar_from_camera(record))
         nears = self._load_nears(record, arrays, K, rng) if self.config.with_near else []
         for keys, near in zip(NEAR_KEYS, nears):
             arrays[keys[0]] = near.rgb
@@ -752,7 +753,7 @@ class KittiDepth(FrameDataset):
         if config.with_near and split in ("select", "test_completion"):
             raise ValueError(f"with_near needs the raw sequences; split {split!r} has single cropped frames")
         if config.with_beam and split in ("select", "test_completion"):
-            raise ValueError(f"with_beam is only available for the synthetic train/val splits, not {split!r}")
+            raise ValueError(f"with_beam needs the train/val splits' full frames, not {split!r}")
         super().__init__(split, config, pose_estimator)
         self._synthetic_beams = synthetic_beam_count(self.root)
         if config.n_beams_total is None:

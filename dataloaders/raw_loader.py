@@ -70,6 +70,7 @@ from dataloaders.depth_io import (DEPTH_SCALE, atomic_write_bytes, depth_to_uint
                                   read_intrinsics_txt, read_rgb, write_depth_png, write_intrinsics_txt)
 from dataloaders.kitti_loader import (FrameDataset, LoaderConfig, SampleRecord, check_sizes_agree, drive_date,
                                       evenly_spaced, frame_number, png_stems)
+from dataloaders.sparsify import lidar_from_camera
 from dataloaders.velodyne import DEFAULT_MIN_DEPTH_M, load_velodyne_bin, project_velodyne
 
 SEQUENCE_SPLITS = ("train", "val")
@@ -126,8 +127,6 @@ class SequenceConfig(LoaderConfig):
             raise ValueError(f"SequenceConfig.holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
         if self.holdout_seed < 0:
             raise ValueError(f"SequenceConfig.holdout_seed must be >= 0, got {self.holdout_seed}")
-        if self.with_beam:
-            raise ValueError("SequenceConfig.with_beam: beam indices exist only for the synthetic KITTI layout")
 
     def to_dict(self) -> dict[str, Any]:
         out = super().to_dict()
@@ -475,6 +474,16 @@ class KittiRawDrives(_SequenceDataset):
                           + (f" (--cameras {' '.join(kept)} says so and silences this)" if kept else ""), stacklevel=2)
         self._finish_listing(records, f"{self.root} (drives {[d.name for d in self.drives]}, "
                                       f"cameras {list(cfg.cameras)})")
+
+    def _lidar_from_camera(self, record: SampleRecord) -> np.ndarray | None:
+        """4 x 4 camera -> Velodyne transform of ``record``'s camera from its drive's date calibration (the
+        beam assignment of ``--sparsify`` / ``--thin-beams``)."""
+        key = (record.drive, record.camera)
+        if key not in self._lidar_calib:
+            drive = next(d for d in self.drives if d.name == record.drive)
+            self._lidar_calib[key] = lidar_from_camera(drive.calib_dir / "calib_cam_to_cam.txt",
+                                                       drive.calib_dir / "calib_velo_to_cam.txt", record.camera)
+        return self._lidar_calib[key]
 
     def _calibration(self, drive: RawDrive, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """(3 x 3 K, 3 x 4 velodyne -> pixel matrix) of ``camera`` on ``drive``'s date."""

@@ -10,17 +10,20 @@ A sparsification is named by a spec string (``LoaderConfig.sparsify``, ``main.py
 
 Scan lines come from the synthetic set's beam-index images when present; real KITTI depth maps have
 none, so ``assign_beams_by_elevation`` recovers each point's laser from its elevation angle seen
-from the LiDAR (1-D k-means started at the HDL-64E's nominal laser elevations).
+from the LiDAR (the calibrated per-laser model of KITTI's HDL-64E, ``hdl64e_kitti_lasers.json``).
 
 Depth maps are ``H x W`` float arrays in metres (0 = no point); beam-index maps are ``H x W`` uint8
 with 0 = no point and ``k + 1`` = beam ``k``, beams counted from the top (docs/conventions.md).
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import zlib
 from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -132,6 +135,17 @@ def lidar_from_camera(cam_to_cam: str | os.PathLike, velo_to_cam: str | os.PathL
     return np.linalg.inv(cam_from_velo)
 
 
+def _velodyne_points(d: np.ndarray, K: np.ndarray, T_lidar_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(flat indices of the valid pixels of H x W depth ``d``, their 3 x n positions in the Velodyne frame, m)."""
+    d = np.asarray(d, dtype=np.float64)
+    flat = np.flatnonzero(d > 0)
+    v, u = np.divmod(flat, d.shape[1])
+    z = d.flat[flat]
+    K = np.asarray(K, dtype=np.float64)
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+    return flat, T_lidar_from_cam[:3, :3] @ cam + T_lidar_from_cam[:3, 3:4]
+
+
 def point_elevations(d: np.ndarray, K: np.ndarray, T_lidar_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Elevation angles of a depth map's points seen from the LiDAR.
 
@@ -142,40 +156,70 @@ def point_elevations(d: np.ndarray, K: np.ndarray, T_lidar_from_cam: np.ndarray)
     Returns:
         (flat indices of the valid pixels into ``d``, their elevations in degrees, + = up).
     """
-    d = np.asarray(d, dtype=np.float64)
-    flat = np.flatnonzero(d > 0)
-    v, u = np.divmod(flat, d.shape[1])
-    z = d.flat[flat]
-    K = np.asarray(K, dtype=np.float64)
-    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-    velo = T_lidar_from_cam[:3, :3] @ cam + T_lidar_from_cam[:3, 3:4]
+    flat, velo = _velodyne_points(d, K, T_lidar_from_cam)
     return flat, np.degrees(np.arctan2(velo[2], np.hypot(velo[0], velo[1])))
 
 
+def laser_model_terms(velo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n x 4 design [1, cos azimuth, sin azimuth, 1 / range], n elevations in degrees) of 3 x n Velodyne points."""
+    azimuth = np.arctan2(velo[1], velo[0])
+    ground_range = np.maximum(np.hypot(velo[0], velo[1]), 0.5)
+    design = np.stack([np.ones_like(azimuth), np.cos(azimuth), np.sin(azimuth), 1.0 / ground_range], axis=1)
+    return design, np.degrees(np.arctan2(velo[2], ground_range))
+
+
+_LASER_MODEL_FILE = Path(__file__).with_name("hdl64e_kitti_lasers.json")
+
+
+@lru_cache(maxsize=1)
+def kitti_laser_model() -> np.ndarray:
+    """64 x 4 per-laser elevation model of KITTI's HDL-64E (top laser first; ``laser_model_terms``' columns),
+    fitted on real KITTI sweeps by experiments/beam_assignment.py --fit."""
+    table = np.asarray(json.loads(_LASER_MODEL_FILE.read_text())["lasers"], dtype=np.float64)
+    if table.shape != (64, 4):
+        raise ValueError(f"{_LASER_MODEL_FILE}: expected 64 x 4 laser coefficients, got {table.shape}")
+    return table
+
+
 def assign_beams_by_elevation(d: np.ndarray, K: np.ndarray, T_lidar_from_cam: np.ndarray | None = None,
-                              nominal_deg: np.ndarray = HDL64E_ELEVATIONS_DEG, n_iter: int = 10) -> np.ndarray:
+                              nominal_deg: np.ndarray | None = None, n_iter: int = 10) -> np.ndarray:
     """Scan line of every LiDAR point of a real depth map, from its elevation angle.
 
-    Each laser of a spinning LiDAR sweeps a cone of fixed elevation, so the points' elevations (seen
-    from the LiDAR origin, not the camera: the 0.08 m height offset alone moves a point 5 m away by
-    ~1 deg, more than two lasers' spacing) cluster around one value per laser. The clusters are
-    found by 1-D k-means started at the nominal laser elevations (sorted, it keeps their order, and
-    lasers that see nothing in the image keep their nominal angle).
+    Each laser of a spinning LiDAR sweeps a cone of nearly fixed elevation, seen from the LiDAR origin (not the
+    camera: the 0.08 m height offset alone moves a point 5 m away by ~1 deg, more than two lasers' spacing).
+
+    * Default (KITTI's HDL-64E): each laser's calibrated elevation model ``kitti_laser_model()``:
+      ``e0 + a cos(az) + b sin(az) + c / range`` (the lasers sit up to ~0.2 m above the Velodyne origin, so
+      near points appear several tenths of a degree higher; each laser is tilted a little), and every point
+      takes the laser whose model is closest. Measured on a held-out real drive against the lasers recorded in
+      the raw sweep's order: ~5 % of the points get a neighbouring laser, < 1 % one farther away
+      (experiments/beam_assignment.py); plain clustering of the elevations got ~50 % wrong.
+    * ``nominal_deg`` given (another sensor, e.g. a synthetic one with even spacing): 1-D k-means of the
+      elevations started at those angles (sorted, it keeps their order; lasers that see nothing in the image
+      keep their nominal angle).
 
     Args:
         d: H x W depth, metres, 0 = none.
         K: 3 x 3 intrinsics of ``d``.
         T_lidar_from_cam: 4 x 4 camera -> Velodyne frame (``lidar_from_camera``); None =
             ``default_lidar_from_camera()`` (KITTI's mounting, no rotation).
-        nominal_deg: the lasers' nominal elevations (degrees), top first; at most 255.
+        nominal_deg: None (KITTI's calibrated lasers), or the lasers' nominal elevations (degrees), top first;
+            at most 255.
         n_iter: k-means iterations.
     Returns:
         H x W uint8: 0 = no point, k + 1 = beam k (k = 0 is the top laser).
     """
+    T = default_lidar_from_camera() if T_lidar_from_cam is None else np.asarray(T_lidar_from_cam, dtype=np.float64)
+    beam = np.zeros(np.shape(d), dtype=np.uint8)
+    if nominal_deg is None:
+        flat, velo = _velodyne_points(d, K, T)
+        design, elevation = laser_model_terms(velo)
+        predicted = design @ kitti_laser_model().T  # n x 64 degrees
+        beam.flat[flat] = (np.argmin(np.abs(predicted - elevation[:, None]), axis=1) + 1).astype(np.uint8)
+        return beam
     nominal = np.asarray(nominal_deg, dtype=np.float64)
     if nominal.ndim != 1 or not 1 <= nominal.size <= 255 or np.any(np.diff(nominal) >= 0):
         raise ValueError("nominal_deg must be 1..255 strictly decreasing elevations (top laser first)")
-    T = default_lidar_from_camera() if T_lidar_from_cam is None else np.asarray(T_lidar_from_cam, dtype=np.float64)
     flat, elevation = point_elevations(d, K, T)
     centres = nominal[::-1].copy()  # ascending for searchsorted
     labels = np.zeros(0, dtype=np.int64)
@@ -184,6 +228,5 @@ def assign_beams_by_elevation(d: np.ndarray, K: np.ndarray, T_lidar_from_cam: np
         sums = np.bincount(labels, weights=elevation, minlength=centres.size)
         counts = np.bincount(labels, minlength=centres.size)
         centres = np.where(counts > 0, sums / np.maximum(counts, 1), centres)
-    beam = np.zeros(np.shape(d), dtype=np.uint8)
     beam.flat[flat] = (centres.size - labels).astype(np.uint8)  # ascending index -> top-first k, plus 1
     return beam

@@ -39,8 +39,8 @@ from options import same_run, split_speed_options  # noqa: E402  (the Runner's r
 IP_BASIC_PUBLISHED = {"rmse": 1288.46, "mae": 302.60, "irmse": 3.78, "imae": 1.29}
 REGIONS = ("gt", "dense", "top")
 REGION_TITLES = {"gt": "semi-dense GT", "dense": "dense GT, full frame", "top": "dense GT, top region"}
-BASELINES = ("nearest", "ip_basic")
-BASELINE_TITLES = {"nearest": "nearest-neighbour fill", "ip_basic": "IP-Basic"}
+BASELINES = ("nearest", "ip_basic", "scan_lines")
+BASELINE_TITLES = {"nearest": "nearest-neighbour fill", "ip_basic": "IP-Basic", "scan_lines": "scan-line fill"}
 
 
 # ============================================================================ scales
@@ -338,22 +338,24 @@ class Runner:
 
 
 def evaluate_baselines(argv: Sequence[str]) -> tuple[dict[str, dict], int, float]:
-    """Evaluate nearest fill and IP-Basic on the validation set that main.py ``argv`` would evaluate on.
+    """Evaluate the classical fills (BASELINES) on the validation set that main.py ``argv`` would evaluate on.
 
     Returns:
-        ({"nearest": {region: metrics}, "ip_basic": {...}}, number of frames, mean valid input pixels per frame).
+        ({"nearest": {region: metrics}, "ip_basic": {...}, "scan_lines": {...}}, number of frames, mean valid
+        input pixels per frame).
     """
     import torch
     import options
     import wiring
     from evaluate import EvaluationAccumulator
     from baselines import ip_basic_fill, nearest_fill
+    from baselines.scan_lines import scan_line_fill
 
     args = options.parse_args(list(argv))
     data_folder = wiring.resolve_data_folder(args)
     split = "select" if args.val == "select" else "val"
     dataset = wiring.build_dataset(args, split, "d", data_folder)
-    fills = {"nearest": nearest_fill, "ip_basic": ip_basic_fill}
+    fills = {"nearest": nearest_fill, "ip_basic": ip_basic_fill, "scan_lines": scan_line_fill}
     accumulators = {key: EvaluationAccumulator() for key in fills}
     n_points = []
     for index in range(len(dataset)):

@@ -21,6 +21,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--height", type=int, default=100, help="raw image height in pixels")
     p.add_argument("--width", type=int, default=324, help="raw image width in pixels")
     p.add_argument("--kitti-size", action="store_true", help="375 x 1242 images and KITTI's HDL-64E LiDAR")
+    p.add_argument("--lidar", default=None, choices=("hdl64e", "hdl32e", "vlp16", "os1_64"),
+                   help="sensor preset (synthetic/config.py LIDAR_PRESETS): Velodyne HDL-64E (KITTI's), HDL-32E, "
+                        "VLP-16 (Puck), Ouster OS1-64; default: the HDL-64E at --kitti-size, else a LiDAR scaled to "
+                        "the image size")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--moving-cars", type=int, default=0, help="number of moving cars per drive")
     p.add_argument("--stereo", action="store_true", help="also render image_03 (0.54 m baseline)")
@@ -36,13 +40,15 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import helper
     from synthetic import KITTI_HW, SyntheticConfig, generate_dataset
+    from synthetic.config import LIDAR_PRESETS
 
     args = parse_args(argv)
     height, width = KITTI_HW if args.kitti_size else (args.height, args.width)
     try:
         config = SyntheticConfig(n_drives=args.drives, n_frames=args.frames, height=height, width=width,
                                  seed=args.seed, moving_cars=args.moving_cars, stereo=args.stereo,
-                                 velodyne_bin=args.velodyne_bin, workers=args.workers)
+                                 velodyne_bin=args.velodyne_bin, workers=args.workers,
+                                 lidar=None if args.lidar is None else LIDAR_PRESETS[args.lidar])
         if args.out.exists() and not args.out.is_dir():
             raise ValueError(f"--out {args.out} is a file, not a folder")
         start = time.perf_counter()

@@ -73,6 +73,17 @@ def kitti_lidar() -> LidarConfig:
     return LidarConfig()
 
 
+# Sensor presets (make_synthetic_kitti.py --lidar), beams evenly spaced over each datasheet's vertical field of
+# view, azimuth step at 10 Hz; mounted where KITTI's HDL-64E is. The HDL-64E's two laser blocks (1/3 and 1/2 deg
+# apart) are approximated by one even spacing, as everywhere in this world.
+LIDAR_PRESETS = {
+    "hdl64e": LidarConfig(),  # Velodyne HDL-64E (KITTI): +2 .. -24.8 deg, 64 lines
+    "hdl32e": LidarConfig(n_beams=32, elev_max_deg=10.67, elev_min_deg=-30.67, az_step_deg=0.16),  # 1.33 deg
+    "vlp16": LidarConfig(n_beams=16, elev_max_deg=15.0, elev_min_deg=-15.0, az_step_deg=0.2),  # VLP-16: 2 deg
+    "os1_64": LidarConfig(n_beams=64, elev_max_deg=16.6, elev_min_deg=-16.6, az_step_deg=0.35),  # Ouster OS1-64
+}
+
+
 def default_lidar(height: int, width: int) -> LidarConfig:
     """The LiDAR for an image of ``height x width`` pixels.
 

@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from dataloaders.calibration import write_cam_to_cam
-from dataloaders.depth_io import read_rgb, write_depth_png, write_intrinsics_txt, write_rgb
+from dataloaders.depth_io import read_depth_png, read_rgb, write_depth_png, write_intrinsics_txt, write_rgb
 from dataloaders.kitti_loader import KittiDepth, LoaderConfig
 from dataloaders.pose_estimator import PoseEstimator, PoseResult
 from inverse_warp import flip_intrinsics, flip_pose
@@ -586,8 +586,20 @@ def test_partial_synthetic_extras_are_errors(tmp_path):
     (root / "synthetic_extras" / drive / "dense_depth" / camera / "0000000003.png").unlink()
     with pytest.raises(FileNotFoundError, match="dense depth"):
         KittiDepth(root, "train", plain())
-    with pytest.raises(FileNotFoundError, match="beam index"):
-        KittiDepth(make_miniature(tmp_path / "plain", splits=("train",)), "train", plain(with_beam=True))
+
+
+def test_real_scans_get_their_beam_index_from_the_elevations(tmp_path):
+    """A set without synthetic extras (real KITTI): with_beam assigns each point its laser by elevation."""
+    from dataloaders.sparsify import assign_beams_by_elevation
+    root = make_miniature(tmp_path / "plain", splits=("train",))
+    flat = KittiDepth(root, "train", plain(with_beam=True))
+    sample = flat[0]
+    d, beam = sample["d"][0].numpy(), sample["beam"][0].numpy()
+    assert np.array_equal(beam > 0, d > 0)
+    record = flat.samples[0]
+    full = read_depth_png(record.sparse_path)
+    expected = assign_beams_by_elevation(full, np.asarray(record.K), None)
+    assert np.array_equal(beam, expected[CROP_TOP:CROP_TOP + 32, CROP_LEFT:CROP_LEFT + 64])
 
 
 def test_selection_split_pairs_by_name_with_own_intrinsics(tmp_path):

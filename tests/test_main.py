@@ -311,7 +311,7 @@ def _check_evaluation(run: Path, tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "model (semi-dense GT)" in out and "nearest (dense GT, full frame)" in out
     record = json.loads((run / "eval_best_select.json").read_text())
-    assert set(record["results"]) == {"model", "nearest", "ip_basic"}
+    assert set(record["results"]) == {"model", *evaluate.BASELINES}
     assert {"gt", "dense", "top"} <= set(record["results"]["model"])
     assert (run / "eval_best_select.md").read_text().count("|") > 20
     before = (run / "eval_best_select.json").read_text()

@@ -139,7 +139,7 @@ def test_zero_above_lidar_needs_predict_and_a_sparse_input(tmp_path, frame, caps
 
 # ============================================================================ 3. classical fills
 
-@pytest.mark.parametrize("method", ["nearest", "ip_basic"])
+@pytest.mark.parametrize("method", ["nearest", "ip_basic", "scan_lines"])
 def test_predict_method_writes_the_baseline_fill_without_a_checkpoint(method, tmp_path, frame, capsys):
     sparse, rgb, K = frame
     out = tmp_path / "out"

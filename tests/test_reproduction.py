@@ -175,26 +175,32 @@ def real_frames():
     return root, files
 
 
-def test_elevation_assignment_on_real_kitti_frames():
-    from dataloaders.calibration import read_intrinsics
-    root, files = real_frames()
-    T = lidar_from_camera(root / "calib_cam_to_cam.txt", root / "calib_velo_to_cam.txt", "image_03")
-    K = read_intrinsics(root / "calib_cam_to_cam.txt", "image_03")
-    for path in files[:3]:
-        with np.load(path) as data:
-            depth = np.asarray(data["velodyne_depth"], np.float32)
-        beam = assign_beams_by_elevation(depth, K, T)
-        flat, elevation = point_elevations(depth, K, T)
-        labels = beam.flat[flat].astype(int)
-        assert np.all(labels >= 1) and np.all(beam[depth == 0] == 0)
-        present = np.unique(labels)
-        assert 35 <= present.size <= len(HDL64E_ELEVATIONS_DEG)  # the camera sees the upper ~45 lasers
-        centres = np.array([elevation[labels == k].mean() for k in present])
-        assert np.all(np.diff(centres) < 0)  # beam index counts downwards
-        spreads = [elevation[labels == k].std() for k in present if np.sum(labels == k) >= 20]
-        assert np.median(spreads) < 0.12  # degrees; lasers are 1/3 to 1/2 deg apart
-        share = np.count_nonzero(subsample_beams(depth, beam, 16, 64)) / np.count_nonzero(depth)
-        assert 0.2 < share < 0.33
+def test_elevation_assignment_on_real_kitti_sweeps_matches_the_recorded_lasers():
+    """On a real drive the laser model is fitted on (udacity) and on another drive (kitti_dc_gt's 0035): the
+    elevation-based index of the projected points against the lasers in the raw sweep's order."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import beam_assignment as ba
+    from dataloaders.calibration import read_projection, velo_to_image
+    cases = [(realdata("udacity_sfnd_kitti") / "2011_09_26", realdata("packnet_kitti_tiny") / "2011_09_26"),
+             (realdata("kitti_dc_gt") / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0035_sync",
+              realdata("kitti_dc_gt") / "kitti_raw" / "2011_09_26")]
+    for drive, calib in cases:
+        scans = sorted((drive / "velodyne_points" / "data").glob("*.bin"))[:2]
+        if not scans:
+            pytest.skip(f"no raw sweeps under {drive}")
+        cam_to_cam, velo_to_cam = calib / "calib_cam_to_cam.txt", calib / "calib_velo_to_cam.txt"
+        P, K = velo_to_image(cam_to_cam, velo_to_cam), read_projection(cam_to_cam, "image_02")[:, :3]
+        T = lidar_from_camera(cam_to_cam, velo_to_cam, "image_02")
+        for path in scans:
+            points = ba.load_velodyne_bin(path)
+            depth, truth = ba.project_with_labels(points, ba.lasers_from_sequence(points), P)
+            valid = depth > 0
+            right = np.mean(assign_beams_by_elevation(depth, K, T)[valid] == truth[valid])
+            nominal = np.mean(assign_beams_by_elevation(depth, K, T, nominal_deg=HDL64E_ELEVATIONS_DEG)[valid]
+                              == truth[valid])
+            assert right > 0.8 and nominal < 0.5, (path, right, nominal)  # measured 0.84-0.92 and 0.06-0.3
+            share = np.count_nonzero(subsample_beams(depth, truth, 16, 64)) / np.count_nonzero(depth)
+            assert 0.2 < share < 0.33
 
 
 def test_calibrated_transform_maps_the_lidar_origin_behind_the_camera():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import evaluate
 import helper
 import main
 import options
@@ -246,7 +247,7 @@ def test_keep_lidar_in_evaluate_and_predict(tiny_root, tmp_path, capsys):
     assert "the LiDAR's depth kept at its pixels" in capsys.readouterr().out
     plain = json.loads((tmp_path / "eval_net_select.json").read_text())["results"]
     kept = json.loads((tmp_path / "eval_net_select_keep_lidar.json").read_text())
-    assert kept["keep_lidar"] and set(kept["results"]) == {"model", "nearest", "ip_basic", "ip_basic_kept"}
+    assert kept["keep_lidar"] and set(kept["results"]) == {"model", *evaluate.BASELINES, "ip_basic_kept"}
     kept = kept["results"]
     assert plain["model"]["gt"]["mae"] == pytest.approx(plain["ip_basic"]["gt"]["mae"], rel=1e-6)
     assert kept["model"]["gt"]["mae"] == pytest.approx(kept["ip_basic_kept"]["gt"]["mae"], rel=1e-6)

@@ -11,13 +11,15 @@ import torch
 import baselines.torch_fill as torch_fill
 from baselines import ip_basic_fill, nearest_fill
 from baselines.ip_basic import fill_empty, fill_holes_repeatedly
-from baselines.torch_fill import ip_basic_fill_torch, nearest_fill_torch
+from baselines.scan_lines import scan_line_fill
+from baselines.torch_fill import ip_basic_fill_torch, nearest_fill_torch, scan_line_fill_torch
 from tests.conftest import realdata
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-FILLS = [(nearest_fill_torch, nearest_fill), (ip_basic_fill_torch, ip_basic_fill)]
-IDS = ["nearest", "ip_basic"]
+FILLS = [(nearest_fill_torch, nearest_fill), (ip_basic_fill_torch, ip_basic_fill),
+         (scan_line_fill_torch, scan_line_fill)]
+IDS = ["nearest", "ip_basic", "scan_lines"]
 IP_BASIC_TOL = 1e-3  # metres: the Gaussian blur differs from OpenCV's by float32 rounding (~3e-5 m measured)
 
 

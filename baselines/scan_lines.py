@@ -1,0 +1,126 @@
+"""Scan-line fill: a classical completion adapted to the gap between a LiDAR's scan lines.
+
+IP-Basic's kernels (5 x 5 dilation, 7 x 7 hole fill) are sized for KITTI's 64-beam scans, whose lines lie
+4-7 pixel rows apart; a 16-beam scan leaves gaps of 16-28 rows, which IP-Basic's chain bridges only in its
+31 x 31 "large hole" step. The scan-line fill instead follows the structure of a spinning LiDAR's scan in the
+image: points are dense along a scan line and sparse across lines, so it
+
+1. drops the points seen through a nearer surface (a point > 1.5 m beyond the nearest point of its 5 x 5
+   neighbourhood: the LiDAR sits above and behind the camera and sees background between foreground pixels);
+2. joins each line: a horizontal closer-wins dilation ``1 x line_width`` (on inverted depth, as IP-Basic),
+   so a line becomes a continuous band;
+3. interpolates every column linearly in depth between the lines above and below each pixel (with a finite
+   ``edge_ratio``, two lines whose depths differ by more than that factor are an edge and the nearer line in
+   rows wins instead: measured worse on the synthetic world at every density);
+4. copies the lowest line's depth down to the image's bottom and the topmost line's depth up to its top
+   (IP-Basic's extension; without it the rows above the LiDAR would be empty), and fills the columns no line
+   reaches from the nearest filled column.
+
+Nothing depends on the number of beams: the gaps are measured per column from the scan itself. The
+parameters (see-through window, line width, edge ratio) were chosen on the KITTI-scale synthetic world's
+validation frames at 16, 32 and 64 beams (experiments/scan_line_params.py; docs/sparse_lidar.md), never on
+real ground truth.
+
+Depth maps are H x W float32 metres, 0 = missing (as every baseline here).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from baselines.nearest import check_sparse_depth
+
+SEE_THROUGH_WINDOW = 5  # pixels: a point > SEE_THROUGH_M farther than the nearest of its window is dropped
+SEE_THROUGH_M = 1.5  # metres (KBNet's and criteria.remove_sparse_outliers' rule)
+LINE_WIDTH = 5  # pixels of the horizontal dilation that joins a scan line's points
+EDGE_RATIO = float("inf")  # interpolate between every two lines (a finite ratio: the nearer line at edges)
+INVERSION_DEPTH = 1000.0  # inversion constant of the closer-wins dilation (metres; above any LiDAR range)
+
+
+def join_scan_lines(depth: np.ndarray, line_width: int = LINE_WIDTH) -> np.ndarray:
+    """H x W metres (0 = none) -> H x W metres: every empty pixel within ``line_width // 2`` columns of a
+    point of its row takes the nearest (in depth: closer wins) of them; points keep their depth."""
+    if line_width < 1 or line_width % 2 == 0:
+        raise ValueError(f"line_width must be odd and >= 1, got {line_width}")
+    inv = np.where(depth > 0, INVERSION_DEPTH - depth, 0.0).astype(np.float32)
+    dilated = cv2.dilate(inv, np.ones((1, line_width), np.uint8))
+    joined = np.where(depth > 0, depth, np.where(dilated > 0, INVERSION_DEPTH - dilated, 0.0))
+    return joined.astype(np.float32)
+
+
+def remove_see_through(depth: np.ndarray, window: int = SEE_THROUGH_WINDOW,
+                       margin_m: float = SEE_THROUGH_M) -> np.ndarray:
+    """H x W metres -> H x W metres without the points seen through a nearer surface: a point more than
+    ``margin_m`` farther than the nearest point of its ``window x window`` neighbourhood is dropped (the
+    LiDAR sits above and behind the camera, so it sees background between the camera's foreground pixels);
+    ``window`` 1 = keep all."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be odd and >= 1, got {window}")
+    if window == 1:
+        return depth
+    nearest = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), np.ones((window, window), np.uint8))
+    return np.where((depth > 0) & (depth <= nearest + margin_m), depth, 0.0).astype(np.float32)
+
+
+def _neighbour_rows(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every pixel of an H x W bool map, the row of the nearest valid pixel at or above it in its column
+    (-1 = none) and at or below it (H = none): two H x W int64 arrays."""
+    H = valid.shape[0]
+    rows = np.arange(H)[:, None]
+    above = np.maximum.accumulate(np.where(valid, rows, -1), axis=0)
+    below = np.minimum.accumulate(np.where(valid, rows, H)[::-1], axis=0)[::-1]
+    return above, below
+
+
+def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line_width: int = LINE_WIDTH,
+                   edge_ratio: float = EDGE_RATIO) -> np.ndarray:
+    """Complete a sparse LiDAR depth map along and between its scan lines (module docstring).
+
+    Args:
+        sparse: H x W depth in metres, 0 = missing (finite, >= 0).
+        see_through_window: odd window of ``remove_see_through`` (1 = keep every point).
+        line_width: odd width in pixels of the horizontal dilation that joins a line's points.
+        edge_ratio: two lines' depths with ``max / min > 1 + edge_ratio`` are an edge: the nearer line wins.
+    Returns:
+        H x W float32 metres; every pixel filled (columns with no point within ``line_width // 2`` columns
+        take the nearest filled column's depth, row by row), all zeros when ``sparse`` has no valid pixel.
+    """
+    depth = check_sparse_depth(sparse, "sparse")
+    if not edge_ratio >= 0:
+        raise ValueError(f"edge_ratio must be >= 0, got {edge_ratio}")
+    joined = join_scan_lines(remove_see_through(depth, see_through_window), line_width)
+    valid = joined > 0
+    if not valid.any():
+        return np.zeros_like(depth)
+    H, W = joined.shape
+    above, below = _neighbour_rows(valid)
+    cols = np.broadcast_to(np.arange(W)[None, :], (H, W))
+    has_above, has_below = above >= 0, below < H
+    z_above = np.where(has_above, joined[np.clip(above, 0, H - 1), cols], 0.0)
+    z_below = np.where(has_below, joined[np.clip(below, 0, H - 1), cols], 0.0)
+    rows = np.arange(H)[:, None].astype(np.float32)
+    gap = np.maximum(below - above, 1).astype(np.float32)
+    t = np.clip((rows - above) / gap, 0.0, 1.0)  # 0 at the line above, 1 at the line below
+    if np.isinf(edge_ratio):
+        same_surface = np.ones(joined.shape, dtype=bool)
+    else:
+        same_surface = np.maximum(z_above, z_below) <= (1.0 + edge_ratio) * np.minimum(z_above, z_below)
+    nearer_line = np.where(t <= 0.5, z_above, z_below)
+    between = np.where(same_surface, (1.0 - t) * z_above + t * z_below, nearer_line)
+    out = np.where(has_above & has_below, between, np.where(has_above, z_above, z_below))
+    out = np.where(valid, joined, out).astype(np.float32)
+    return _fill_empty_columns(out)
+
+
+def _fill_empty_columns(depth: np.ndarray) -> np.ndarray:
+    """H x W metres whose empty columns (no scan-line point near them) take, row by row, the nearest filled
+    column's depth (the left one on a tie)."""
+    filled = depth > 0
+    if filled.all() or not filled.any():
+        return depth
+    W = depth.shape[1]
+    left, right = (index.T for index in _neighbour_rows(filled.T))
+    rows = np.arange(depth.shape[0])[:, None]
+    use_left = (left >= 0) & ((right >= W) | (np.arange(W)[None, :] - left <= right - np.arange(W)[None, :]))
+    nearest = np.where(use_left, depth[rows, np.clip(left, 0, W - 1)], depth[rows, np.clip(right, 0, W - 1)])
+    return np.where(filled, depth, nearest).astype(np.float32)
