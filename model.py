@@ -44,8 +44,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scaffold import (SCAFFOLD_HEADS, SCAFFOLDS, apply_residual, local_candidates, n_candidates, scaffold_fill,
-                      select_depth)
+from scaffold import (SCAFFOLD_HEADS, SCAFFOLDS, apply_residual, head_candidates, line_candidates, local_candidates,
+                      scaffold_fill, select_depth)
 
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
 BLOCKS_PER_STAGE = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -247,7 +247,8 @@ class DepthCompletionNet(nn.Module):
         scaffold_head: with a scaffold, "residual" (fill x exp(r)) or "select" (``scaffold.py``: the
             network also blends the farthest / nearest LiDAR depths of 5, 9 and 15 px windows, which
             are extra depth inputs, through a softmax and a gate; the untrained network still
-            outputs the fill exactly).
+            outputs the fill exactly), or "lines" (the same softmax and gate over the depths of the two
+            scan lines above and the two below each pixel, ``scaffold.line_candidates``: sparse LiDARs).
     """
 
     # where the scaffold is filled (scaffold.FILL_BACKENDS), not part of the network's config: the deployed module
@@ -274,7 +275,8 @@ class DepthCompletionNet(nn.Module):
         self.min_depth = cfg["min_depth"]
         self.output_scale = cfg["output_scale"]
         self.scaffold = cfg["scaffold"]
-        self.select = cfg["scaffold_head"] == "select"
+        self.head = cfg["scaffold_head"]
+        self.select = self.head != "residual"  # select / lines: a softmax over candidate depths
         self.scaffold_floor = max(cfg["init_depth"], cfg["min_depth"], 1e-3)  # metres, where the fill is empty
         w, act = cfg["width"], activation
         # Total downsampling factor: conv3..conv(P+1) halve each (P - 1 of them), max-pool once more.
@@ -286,7 +288,7 @@ class DepthCompletionNet(nn.Module):
         dec_out = self._build_decoder(w, enc_channels, act, convt1_stride=2 if cfg["maxpool"] else 1)
         self.dropout = nn.Dropout2d(cfg["dropout"]) if cfg["dropout"] > 0 else None
         n_final = dec_out[1] + (enc_channels[1] if self.skip else 0)
-        n_out = n_candidates() + 2 if self.select else 1  # select: r, gate, K logits
+        n_out = head_candidates(self.head) + 2 if self.select else 1  # select / lines: r, gate, K logits
         self.convtf = nn.Sequential(nn.Conv2d(n_final, n_out, 1, bias=True))
         self.reset_parameters(cfg["init_std"], cfg["init_depth"])
 
@@ -299,7 +301,8 @@ class DepthCompletionNet(nn.Module):
             n_depth = n_image = width
         if self.use_depth:
             # sparse depth (+ its fill (+ the select head's other candidates))
-            n_channels = KEY_CHANNELS["d"] + (self.scaffold != "none") + (n_candidates() - 1) * self.select
+            n_channels = (KEY_CHANNELS["d"] + (self.scaffold != "none")
+                          + max(head_candidates(self.head) - 1, 0))
             self.conv1_d = conv_bn_act(n_channels, n_depth, 3, 1, activation)
         if self.image_key is not None:
             self.conv1_img = conv_bn_act(KEY_CHANNELS[self.image_key], n_image, 3, 1, activation)
@@ -426,6 +429,8 @@ class DepthCompletionNet(nn.Module):
         """The select head's N x K x H x W candidate depths (metres), or None without that head."""
         if not self.select:
             return None
+        if self.head == "lines":
+            return line_candidates(batch["d"], self.base(scaffold))
         return local_candidates(batch["d"], self.base(scaffold))
 
     def raw_output(self, batch: Mapping[str, torch.Tensor], scaffold: torch.Tensor | None = None,

@@ -224,7 +224,9 @@ def _add_model_options(group) -> None:
                        help="with --scaffold: residual = fill x exp(r); select = the network also blends the "
                             "farthest / nearest LiDAR depths of 5, 9, 15 px windows around each pixel (a "
                             "softmax and a gate, zero-initialised: the untrained network still outputs the "
-                            "fill), which lets it move object boundaries the fill smears")
+                            "fill), which lets it move object boundaries the fill smears; lines = the same over "
+                            "the depths of the two scan lines above and the two below each pixel (for sparse "
+                            "LiDARs: the image tells which line's surface a pixel between them belongs to)")
 
 
 def _init_depth(text: str) -> float | str:
@@ -561,7 +563,7 @@ def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
         raise ValueError(f"--scaffold {args.scaffold} fills the sparse depth: needs --input d, rgbd or gd, "
                          f"not --input {args.input}")
     if args.scaffold_head != "residual" and args.scaffold == "none":
-        raise ValueError(f"--scaffold-head {args.scaffold_head} refines a scaffold: give --scaffold nearest or ipbasic")
+        raise ValueError(f"--scaffold-head {args.scaffold_head} refines a scaffold: give --scaffold nearest, ipbasic or lines")
     if args.batch_size is None:
         args.batch_size = 16 if args.input == "d" else 8
     step, gamma = LR_DECAYS[args.lr_decay]

@@ -89,7 +89,7 @@ def scaffold_fill(sparse, kind: str, backend: str = "auto"):
 # exactly; the straight-through clamp keeps every pixel's gate trainable (a plain clamp would
 # freeze those that step below 0 on the first update).
 
-SCAFFOLD_HEADS = ("residual", "select")
+SCAFFOLD_HEADS = ("residual", "select", "lines")
 MAX_LOG_RESIDUAL = 5.0  # |r| clamp: a factor e^5 ~ 150 either way, keeps exp finite in any dtype
 
 
@@ -103,6 +103,23 @@ SELECT_WINDOWS = (5, 9, 15)  # pixels: the windows whose farthest and nearest Li
 def n_candidates(windows: tuple[int, ...] = SELECT_WINDOWS) -> int:
     """K: the scaffold plus a far and a near depth per window."""
     return 1 + 2 * len(windows)
+
+
+def head_candidates(head: str) -> int:
+    """K of a scaffold head: 0 (residual), the select head's ``n_candidates()``, or 5 for the lines head (the
+    scaffold and the two scan lines above and the two below each pixel)."""
+    return {"residual": 0, "select": n_candidates(), "lines": 5}[head]
+
+
+def line_candidates(sparse, scaffold):
+    """The lines head's candidates: N x 5 x H x W metres, the scaffold, then the depths of the nearest scan line
+    above, below, the second above and the second below each pixel (``torch_fill.scan_line_neighbours_torch``;
+    the scaffold where there is none). At 16 beams a per-pixel oracle choosing among the first three cuts the
+    scan-line fill's RMSE by ~45 % on the synthetic world: the image can tell which surface a pixel belongs to."""
+    import torch
+    from baselines.torch_fill import scan_line_neighbours_torch
+    neighbours = scan_line_neighbours_torch(finite_depth(sparse.detach().float())).to(scaffold.dtype)
+    return torch.cat([scaffold, torch.where(neighbours > 0, neighbours, scaffold)], dim=1)
 
 
 def finite_depth(sparse):

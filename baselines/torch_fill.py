@@ -54,7 +54,7 @@ import torch.nn.functional as F
 from baselines.ip_basic import FAR_MARGIN, MAX_DEPTH
 from baselines.scan_lines import EDGE_RATIO, INVERSION_DEPTH, LINE_WIDTH, SEE_THROUGH_M, SEE_THROUGH_WINDOW
 
-__all__ = ["ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch"]
+__all__ = ["ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch", "scan_line_neighbours_torch"]
 
 # OpenCV's DIST_L2 / DIST_MASK_5 weights (1, 1.4, 2.1969 pixels) in 16-bit fixed point.
 AXIS, DIAGONAL, KNIGHT = 65536, 91750, 143976
@@ -557,6 +557,83 @@ def _cummin_rows(x: torch.Tensor) -> torch.Tensor:
     return _cummin_last(x.transpose(-1, -2).contiguous()).transpose(-1, -2).contiguous()
 
 
+def _joined_lines(depth: torch.Tensor, see_through_window: int, line_width: int) -> torch.Tensor:
+    """B x H x W metres -> the joined scan lines (``baselines.scan_lines.join_scan_lines`` after
+    ``remove_see_through``), B x H x W metres, 0 between the lines."""
+    valid = depth > 0
+    if see_through_window > 1:  # baselines.scan_lines.remove_see_through
+        nearest = -_box_max(torch.where(valid, -depth, float("-inf")), see_through_window // 2)
+        valid = valid & (depth <= nearest + SEE_THROUGH_M)
+        depth = torch.where(valid, depth, 0.0)
+    inv = torch.where(valid, INVERSION_DEPTH - depth, 0.0)
+    dilated = _window_max_1d(inv, line_width // 2, dim=-1)
+    return torch.where(valid, depth, torch.where(dilated > 0, INVERSION_DEPTH - dilated, 0.0))
+
+
+def _lines_above_below(joined: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows (B x H x W int32) of the nearest joined-line pixel at or above each pixel (-1 = none) and at or below
+    it (H = none), per column."""
+    height = joined.shape[-2]
+    valid = joined > 0
+    rows = torch.arange(height, device=joined.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
+    above = -_cummin_rows(torch.where(valid, -rows, 1))
+    below = _cummin_rows(torch.where(valid, rows, height).flip(-2)).flip(-2)
+    return above, below
+
+
+def _depth_at_rows(joined: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """joined[b, rows[b, i, j], j], 0 where the row is outside the image."""
+    height = joined.shape[-2]
+    inside = (rows >= 0) & (rows < height)
+    return torch.where(inside, torch.gather(joined, 1, rows.clamp(0, height - 1).long()), 0.0)
+
+
+@torch.no_grad()
+def scan_line_neighbours_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
+                               line_width: int = LINE_WIDTH) -> torch.Tensor:
+    """The depths of the two nearest scan lines above and the two below every pixel (the joined lines of the
+    scan-line fill): N x 4 x H x W metres (above, below, second above, second below; 0 = none).
+
+    A pixel between two lines belongs to one of the surfaces the lines hit (or to one just beyond): these are
+    the candidates of ``--scaffold-head lines``, which picks among them where the image shows an edge."""
+    _check_input(sparse)
+    batch, _, height, width = sparse.shape
+    depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
+    joined = _joined_lines(depth, see_through_window, line_width)
+    above, below = _lines_above_below(joined)
+    # the line before the line above: the nearest line pixel at or above the row above the line's top row
+    line_top, line_bottom = above, below
+    above_of_row = torch.cat([torch.full_like(above[:, :1], -1), above[:, :-1]], dim=1)
+    below_of_row = torch.cat([below[:, 1:], torch.full_like(below[:, :1], height)], dim=1)
+    # walk over the line the pixel's neighbour line occupies (a line is 1-2 rows high after the join)
+    second_above = _gather_rows(above_of_row, _first_row_of_run(line_top, joined, up=True))
+    second_below = _gather_rows(below_of_row, _first_row_of_run(line_bottom, joined, up=False))
+    return torch.stack([_depth_at_rows(joined, above), _depth_at_rows(joined, below),
+                        _depth_at_rows(joined, second_above), _depth_at_rows(joined, second_below)], dim=1)
+
+
+def _first_row_of_run(rows: torch.Tensor, joined: torch.Tensor, up: bool) -> torch.Tensor:
+    """For the line pixel at ``rows`` (per pixel), the outermost row of the run of line pixels it belongs to,
+    going up (``up``) or down its column (runs of up to 3 rows: a joined line is 1-2 rows high)."""
+    height = joined.shape[-2]
+    valid = joined > 0
+    out = rows
+    for _ in range(2):
+        step = out - 1 if up else out + 1
+        inside = (step >= 0) & (step < height) & (out >= 0) & (out < height)
+        on_line = inside & torch.gather(valid, 1, step.clamp(0, height - 1).long())
+        out = torch.where(on_line, step, out)
+    return out
+
+
+def _gather_rows(index_map: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """index_map[b, rows[b, i, j], j] (B x H x W int32), -1 / H passed through for rows outside the image."""
+    height = index_map.shape[-2]
+    inside = (rows >= 0) & (rows < height)
+    fill = torch.where(rows < 0, torch.full_like(rows, -1), torch.full_like(rows, height))
+    return torch.where(inside, torch.gather(index_map, 1, rows.clamp(0, height - 1).long()), fill)
+
+
 @torch.no_grad()
 def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
                          line_width: int = LINE_WIDTH, edge_ratio: float = EDGE_RATIO) -> torch.Tensor:
@@ -569,21 +646,12 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
         raise ValueError(f"line_width must be odd and >= 1, got {line_width}")
     batch, _, height, width = sparse.shape
     depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
-    valid = depth > 0
-    if see_through_window > 1:  # baselines.scan_lines.remove_see_through
-        nearest = -_box_max(torch.where(valid, -depth, float("-inf")), see_through_window // 2)
-        valid = valid & (depth <= nearest + SEE_THROUGH_M)
-        depth = torch.where(valid, depth, 0.0)
-    inv = torch.where(valid, INVERSION_DEPTH - depth, 0.0)
-    dilated = _window_max_1d(inv, line_width // 2, dim=-1)
-    joined = torch.where(valid, depth, torch.where(dilated > 0, INVERSION_DEPTH - dilated, 0.0))
+    joined = _joined_lines(depth, see_through_window, line_width)
     valid = joined > 0
     rows = torch.arange(height, device=depth.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
-    above = -_cummin_rows(torch.where(valid, -rows, 1))          # nearest valid row at or above, -1 = none
-    below = _cummin_rows(torch.where(valid, rows, height).flip(-2)).flip(-2)  # at or below, H = none
+    above, below = _lines_above_below(joined)  # nearest line rows at or above (-1 = none) / below (H = none)
     has_above, has_below = above >= 0, below < height
-    z_above = torch.where(has_above, torch.gather(joined, 1, above.clamp(0, height - 1).long()), 0.0)
-    z_below = torch.where(has_below, torch.gather(joined, 1, below.clamp(0, height - 1).long()), 0.0)
+    z_above, z_below = _depth_at_rows(joined, above), _depth_at_rows(joined, below)
     gap = torch.clamp(below - above, min=1).to(torch.float32)
     t = torch.clamp((rows - above).to(torch.float32) / gap, 0.0, 1.0)
     if edge_ratio == float("inf"):

@@ -139,3 +139,29 @@ def test_thin_beams_training_scores_only_the_dropped_lines(tmp_path, tmp_path_fa
     expected = (pred[hidden].clamp(min=1e-3).log() - batch["d"][hidden].log()).abs().mean()
     torch.testing.assert_close(parts["depth"], expected.detach())
     assert trainer.optimise(total)
+
+
+def test_line_neighbours_are_the_two_scan_lines_above_and_below():
+    from baselines.torch_fill import scan_line_neighbours_torch
+    d = torch.zeros(1, 1, 30, 5)
+    for row, depth in [(3, 10.0), (10, 20.0), (11, 20.0), (18, 30.0), (25, 40.0)]:  # rows 10-11: one line
+        d[0, 0, row] = depth
+    neighbours = scan_line_neighbours_torch(d)[0, :, :, 2]
+    expected = {0: [0, 10, 0, 20], 5: [10, 20, 0, 30], 10: [20, 20, 10, 30], 12: [20, 30, 10, 40],
+                20: [30, 40, 20, 0], 29: [40, 0, 30, 0]}
+    for row, values in expected.items():
+        assert neighbours[:, row].tolist() == values, row
+
+
+def test_untrained_lines_head_outputs_the_scan_line_fill_and_trains():
+    from model import DepthCompletionNet
+    net = DepthCompletionNet("rgbd", 18, width=8, scaffold="lines", scaffold_head="lines")
+    batch = {"rgb": torch.rand(2, 3, 48, 80) * 255, "d": torch.zeros(2, 1, 48, 80)}
+    batch["d"][:, :, 2::7] = torch.rand(2, 1, 7, 80) * 30 + 2
+    torch.testing.assert_close(net(batch), scaffold_fill(batch["d"], "lines"))
+    candidates = net.candidates(batch, net.fill(batch))
+    assert candidates.shape == (2, 5, 48, 80)
+    DepthCompletionNet.from_config(net.to_config())  # the head is part of the checkpoint's config
+    loss = (net(batch) - 10).abs().mean()
+    loss.backward()
+    assert net.convtf[0].weight.grad.abs().sum() > 0
