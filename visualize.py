@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -134,18 +134,26 @@ def comparison_grid(rows: Iterable[Mapping[str, Any]], max_depth: float, colorma
     Returns:
         H_total x W_total x 3 uint8 RGB image with ``gap``-pixel white separators.
     """
-    rendered = []
+    tile_rows = []
     for row in rows:
         pred = depth_to_numpy(row["pred"])
         gt = depth_to_numpy(row["gt"]) if row.get("gt") is not None else np.zeros_like(pred)
-        tiles = [image_to_uint8(row["rgb"]),
-                 colorize_depth(dilate_sparse(depth_to_numpy(row["d"])), max_depth, colormap),
-                 colorize_depth(pred, max_depth, colormap),
-                 colorize_depth(gt, max_depth, colormap)]
-        rendered.append(_hstack(tiles, gap))
-    if not rendered:
-        raise ValueError("comparison_grid needs at least one row")
-    tile_w = (rendered[0].shape[1] - 3 * gap) // 4
+        tile_rows.append([image_to_uint8(row["rgb"]),
+                          colorize_depth(dilate_sparse(depth_to_numpy(row["d"])), max_depth, colormap),
+                          colorize_depth(pred, max_depth, colormap),
+                          colorize_depth(gt, max_depth, colormap)])
+    return titled_grid(tile_rows, titles, max_depth, colormap, gap)
+
+
+def titled_grid(tile_rows: Sequence[Sequence[np.ndarray]], titles: Sequence[str], max_depth: float,
+                colormap: str = "turbo", gap: int = 2) -> np.ndarray:
+    """Tiles (H x W x 3 uint8, one list per row, as many per row as ``titles``) under a header of column titles
+    (shortened to fit) and above the colour bar of the depth columns' scale (0 .. ``max_depth`` metres)."""
+    if not tile_rows:
+        raise ValueError("titled_grid needs at least one row")
+    rendered = [_hstack(list(tiles), gap) for tiles in tile_rows]
+    n_columns = len(titles)
+    tile_w = (rendered[0].shape[1] - (n_columns - 1) * gap) // n_columns
     text_px = int(np.clip(tile_w // 16, 8, 16))
     header = np.full((text_px * 2, rendered[0].shape[1], 3), 255, np.uint8)
     for index, title in enumerate(titles):
@@ -156,6 +164,27 @@ def comparison_grid(rows: Iterable[Mapping[str, Any]], max_depth: float, colorma
                   text_px)
     bar = color_bar(rendered[0].shape[1], max_depth, colormap, text_px)
     return np.concatenate([header, _vstack(rendered, gap), bar], axis=0)
+
+
+def tile_mosaic(tiles: Sequence[np.ndarray], titles: Sequence[str], n_columns: int, max_depth: float,
+                colormap: str = "turbo", gap: int = 2) -> np.ndarray:
+    """Equal-size tiles (H x W x 3 uint8), each under its own title, ``n_columns`` per row (the last row padded
+    white), above the colour bar of the depth tiles' scale (0 .. ``max_depth`` metres)."""
+    if not tiles or len(tiles) != len(titles):
+        raise ValueError(f"tile_mosaic needs one title per tile, got {len(tiles)} tiles and {len(titles)} titles")
+    tile_h, tile_w = tiles[0].shape[:2]
+    text_px = int(np.clip(tile_w // 24, 8, 16))
+    titled = []
+    for tile, title in zip(tiles, titles):
+        header = np.full((text_px * 2, tile_w, 3), 255, np.uint8)
+        while len(title) > 1 and _text_width(title, text_px) > tile_w - 2:
+            title = title[:-2] + "."
+        _put_text(header, title, max(0, (tile_w - _text_width(title, text_px)) // 2), text_px * 3 // 2, text_px)
+        titled.append(np.concatenate([header, tile], axis=0))
+    blank = np.full_like(titled[0], 255)
+    titled += [blank] * (-len(titled) % n_columns)
+    rows = [_hstack(titled[i:i + n_columns], gap) for i in range(0, len(titled), n_columns)]
+    return np.concatenate([_vstack(rows, gap), color_bar(rows[0].shape[1], max_depth, colormap, text_px)], axis=0)
 
 
 def _hstack(tiles: list[np.ndarray], gap: int) -> np.ndarray:

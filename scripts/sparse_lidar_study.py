@@ -13,7 +13,10 @@ a checkpoint's gain is relative to it.
 
 Writes OUT/sparse_lidar.md (the targets table of the 16 / 32 / 64-beam rows, the sparsity table, power-law fits
 RMSE = c * x^p of each curve, x = input points per frame, and the two findings of the paper's sparsity study
-re-examined), OUT/sparse_lidar.json and OUT/sparse_lidar_loglog.png (split ``full``).
+re-examined), OUT/sparse_lidar.json, OUT/sparse_lidar_loglog.png (split ``full``) and OUT/sparse_lidar_frame.png:
+the first frame of the first split at ``--picture-beams`` lines, image | input | scan-line fill | each checkpoint |
+GT, a white line at the topmost LiDAR row (what a predictor puts above it, in the sky and the trees, no LiDAR
+point scores). Real KITTI frames are CC BY-NC-SA: keep such a picture under results/, never commit it.
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ import experiment_utils as xu  # noqa: E402
 
 N_BEAMS = 64  # the HDL-64E of KITTI's frames
 SAMPLINGS = {"beams": "scan lines", "uniform_match_beams": "uniform"}
-SPLITS = {"full": ("val", (352, 1216)), "select": ("select", None)}
+SPLITS = {"full": "val", "select": "select"}  # split -> KittiDepth split; "full" is bottom-cropped (--crop)
 METRICS = ("rmse", "mae")
 
 
@@ -44,13 +47,14 @@ def checkpoint_name(path: Path) -> str:
     return path.stem
 
 
-def score_split(root: Path, split: str, levels, samplings, nets: dict, device: torch.device) -> dict:
+def score_split(root: Path, split: str, levels, samplings, nets: dict, device: torch.device,
+                full_crop: tuple[int, int]) -> dict:
     """{sampling: {level: {"points": mean input points, predictor: {"rmse", "mae"}}}} of one split."""
     from torch.utils.data import default_collate
     from dataloaders.kitti_loader import KittiDepth, LoaderConfig
     from evaluate import BASELINES, EvaluationAccumulator, baseline_fill
     from wiring import predict_batch
-    split_key, crop = SPLITS[split]
+    split_key, crop = SPLITS[split], (full_crop if split == "full" else None)
     out: dict = {}
     for sampling in samplings:
         for level in levels:
@@ -77,6 +81,36 @@ def score_split(root: Path, split: str, levels, samplings, nets: dict, device: t
             print(f"{split} {spec or 'as recorded'}: " + ", ".join(
                 f"{name} {cell[name]['rmse']:.0f} / {cell[name]['mae']:.0f}" for name in accumulators), flush=True)
     return out
+
+
+def write_frame_picture(root: Path, split: str, level: int, nets: dict, device: torch.device, path: Path,
+                        full_crop: tuple[int, int]) -> Path:
+    """image | K-line input | scan-line fill | each checkpoint | semi-dense GT of the split's first frame, one
+    colour scale, the topmost LiDAR row marked white in the depth tiles."""
+    from torch.utils.data import default_collate
+    import visualize
+    from criteria import rows_above_lidar
+    from dataloaders.kitti_loader import KittiDepth, LoaderConfig
+    from evaluate import baseline_fill
+    from wiring import predict_batch
+    split_key, crop = SPLITS[split], (full_crop if split == "full" else None)
+    dataset = KittiDepth(root, split_key, LoaderConfig(modality="rgbd", sparsify=spec_of("beams", level), hflip=False,
+                                                       jitter=0.0, crop_hw=crop))
+    batch = default_collate([dataset[0]])
+    depths = {"input": batch["d"], "scan-line fill": baseline_fill(batch, "scan_lines"),
+              **{name: predict_batch(net, batch, device).cpu() for name, net in nets.items()}, "GT": batch["gt"]}
+    first_row = int((~rows_above_lidar(batch["d"]))[0, 0, :, 0].nonzero()[0, 0]) if (batch["d"] > 0).any() else 0
+    max_depth = 80.0
+    tiles = [visualize.image_to_uint8(batch["rgb"][0])]
+    for name, depth in depths.items():
+        depth = visualize.depth_to_numpy(depth[0])
+        tile = visualize.colorize_depth(visualize.dilate_sparse(depth) if name in ("input", "GT") else depth, max_depth)
+        tile[max(first_row - 1, 0)] = 255
+        tiles.append(tile)
+    titles = ["image", f"{level}-line input (white: its top row)", *list(depths)[1:]]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    visualize.save_image(path, visualize.tile_mosaic(tiles, titles, 2, max_depth))
+    return path
 
 
 def best_classical(cell: dict) -> dict:
@@ -204,11 +238,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samplings", nargs="+", default=list(SAMPLINGS), choices=list(SAMPLINGS))
     parser.add_argument("--out", type=Path, default=Path("results/sparse_lidar"))
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--crop", type=int, nargs=2, default=[352, 1216], metavar=("H", "W"),
+                        help="split full's bottom crop (pixels; KITTI's val frames as main.py --val full)")
+    parser.add_argument("--picture-beams", type=int, default=16, help="scan lines of the picture's input")
     args = parser.parse_args(argv)
     if not args.data_folder.is_dir():
         parser.exit(2, f"sparse_lidar_study.py: --data-folder {args.data_folder}: not a folder\n")
-    if min(args.levels) < 1 or max(args.levels) > N_BEAMS:
-        parser.exit(2, f"sparse_lidar_study.py: --levels must lie in 1..{N_BEAMS}\n")
+    if min(args.levels + [args.picture_beams]) < 1 or max(args.levels + [args.picture_beams]) > N_BEAMS:
+        parser.exit(2, f"sparse_lidar_study.py: --levels and --picture-beams must lie in 1..{N_BEAMS}\n")
     for path in args.checkpoints:
         if not path.is_file():
             parser.exit(2, f"sparse_lidar_study.py: checkpoint {path}: no such file\n")
@@ -223,8 +260,11 @@ def main(argv: list[str] | None = None) -> int:
     levels = sorted(set(args.levels))
     start = time.monotonic()
     samplings = ["beams", *(s for s in args.samplings if s != "beams")]
-    results = {split: score_split(args.data_folder, split, levels, samplings, nets, device) for split in args.splits}
+    results = {split: score_split(args.data_folder, split, levels, samplings, nets, device,
+                                      tuple(args.crop)) for split in args.splits}
     files = write_outputs(args.out, results, list(nets), levels, argv, time.monotonic() - start)
+    files.append(write_frame_picture(args.data_folder, args.splits[0], args.picture_beams, nets, device,
+                                     args.out / "sparse_lidar_frame.png", tuple(args.crop)))
     print("\n".join(f"wrote {path}" for path in files))
     return 0
 

@@ -165,3 +165,35 @@ def test_untrained_lines_head_outputs_the_scan_line_fill_and_trains():
     loss = (net(batch) - 10).abs().mean()
     loss.backward()
     assert net.convtf[0].weight.grad.abs().sum() > 0
+
+
+def test_sparse_lidar_study_scores_the_fills_and_a_checkpoint_and_draws_the_frame(tmp_path, tmp_path_factory):
+    """scripts/sparse_lidar_study.py on the tiny synthetic set (split full at its size): the targets table names
+    the best classical fill per metric and the checkpoint's gain over it; the json, plot and frame picture exist."""
+    import importlib.util
+    import json
+    from pathlib import Path
+    from tests.test_main import tiny_args, tiny_dataset_root
+    root = tiny_dataset_root(tmp_path_factory)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "sparse_lidar_study.py"
+    spec = importlib.util.spec_from_file_location("sparse_lidar_study", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    from main import main as main_entry
+    assert main_entry(tiny_args(root, tmp_path, "--epochs", "1", "--max-train-samples", "2", "--max-val-samples", "1",
+                                "-m", "sparse", "--scaffold", "lines", "--scaffold-head", "lines", "--run-name", "r",
+                                "--no-tensorboard")) == 0
+    out = tmp_path / "study"
+    assert study.main(["--data-folder", str(root), "--checkpoints", str(tmp_path / "r" / "last.pth"),
+                       "--levels", "16", "64", "--splits", "full", "--crop", "32", "128", "--out", str(out),
+                       "--picture-beams", "16"]) == 0
+    text = (out / "sparse_lidar.md").read_text()
+    assert "best classical" in text and "last" in text
+    results = json.loads((out / "sparse_lidar.json").read_text())["results"]["full"]
+    cell = results["beams"]["16"]
+    assert set(cell) >= {"nearest", "ip_basic", "scan_lines", "last", "points"}
+    assert all(cell[name]["rmse"] > 0 for name in ("nearest", "ip_basic", "scan_lines", "last"))
+    assert (out / "sparse_lidar_frame.png").stat().st_size > 0
+    with pytest.raises(SystemExit) as exit_info:
+        study.main(["--data-folder", str(tmp_path / "nowhere"), "--out", str(out)])
+    assert exit_info.value.code == 2
