@@ -589,6 +589,26 @@ def _depth_at_rows(joined: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def scan_line_rows_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
+                         line_width: int = LINE_WIDTH) -> tuple[torch.Tensor, torch.Tensor]:
+    """The joined scan lines of the scan-line fill (N x H x W metres, 0 between lines) and, per pixel, the rows of
+    the nearest line pixel above, below, of the second line above and the second below in its column:
+    N x 4 x H x W int32 (-1 = none above, H = none below)."""
+    _check_input(sparse)
+    batch, _, height, width = sparse.shape
+    depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
+    joined = _joined_lines(depth, see_through_window, line_width)
+    above, below = _lines_above_below(joined)
+    # the line before the line above: the nearest line pixel at or above the row above the line's top row
+    above_of_row = torch.cat([torch.full_like(above[:, :1], -1), above[:, :-1]], dim=1)
+    below_of_row = torch.cat([below[:, 1:], torch.full_like(below[:, :1], height)], dim=1)
+    # walk over the line the pixel's neighbour line occupies (a line is 1-2 rows high after the join)
+    second_above = _gather_rows(above_of_row, _first_row_of_run(above, joined, up=True))
+    second_below = _gather_rows(below_of_row, _first_row_of_run(below, joined, up=False))
+    return joined, torch.stack([above, below, second_above, second_below], dim=1)
+
+
+@torch.no_grad()
 def scan_line_neighbours_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
                                line_width: int = LINE_WIDTH) -> torch.Tensor:
     """The depths of the two nearest scan lines above and the two below every pixel (the joined lines of the
@@ -596,20 +616,8 @@ def scan_line_neighbours_torch(sparse: torch.Tensor, *, see_through_window: int 
 
     A pixel between two lines belongs to one of the surfaces the lines hit (or to one just beyond): these are
     the candidates of ``--scaffold-head lines``, which picks among them where the image shows an edge."""
-    _check_input(sparse)
-    batch, _, height, width = sparse.shape
-    depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
-    joined = _joined_lines(depth, see_through_window, line_width)
-    above, below = _lines_above_below(joined)
-    # the line before the line above: the nearest line pixel at or above the row above the line's top row
-    line_top, line_bottom = above, below
-    above_of_row = torch.cat([torch.full_like(above[:, :1], -1), above[:, :-1]], dim=1)
-    below_of_row = torch.cat([below[:, 1:], torch.full_like(below[:, :1], height)], dim=1)
-    # walk over the line the pixel's neighbour line occupies (a line is 1-2 rows high after the join)
-    second_above = _gather_rows(above_of_row, _first_row_of_run(line_top, joined, up=True))
-    second_below = _gather_rows(below_of_row, _first_row_of_run(line_bottom, joined, up=False))
-    return torch.stack([_depth_at_rows(joined, above), _depth_at_rows(joined, below),
-                        _depth_at_rows(joined, second_above), _depth_at_rows(joined, second_below)], dim=1)
+    joined, rows = scan_line_rows_torch(sparse, see_through_window=see_through_window, line_width=line_width)
+    return torch.stack([_depth_at_rows(joined, rows[:, k]) for k in range(rows.shape[1])], dim=1)
 
 
 def _first_row_of_run(rows: torch.Tensor, joined: torch.Tensor, up: bool) -> torch.Tensor:
