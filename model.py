@@ -44,8 +44,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scaffold import (N_LINE_FEATURES, SCAFFOLD_HEADS, SCAFFOLDS, apply_residual, head_candidates, line_candidates,
-                      line_features, local_candidates, scaffold_fill, select_depth)
+from scaffold import (SCAFFOLD_HEADS, SCAFFOLDS, apply_residual, head_candidates, line_candidates, local_candidates,
+                      scaffold_fill, select_depth)
 
 MODALITIES = ("d", "rgb", "rgbd", "g", "gd")
 BLOCKS_PER_STAGE = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -300,9 +300,9 @@ class DepthCompletionNet(nn.Module):
         else:
             n_depth = n_image = width
         if self.use_depth:
-            # sparse depth (+ its fill (+ the select head's other candidates (+ the lines head's features)))
+            # sparse depth (+ its fill (+ the select head's other candidates))
             n_channels = (KEY_CHANNELS["d"] + (self.scaffold != "none")
-                          + max(head_candidates(self.head) - 1, 0) + N_LINE_FEATURES * (self.head == "lines"))
+                          + max(head_candidates(self.head) - 1, 0))
             self.conv1_d = conv_bn_act(n_channels, n_depth, 3, 1, activation)
         if self.image_key is not None:
             self.conv1_img = conv_bn_act(KEY_CHANNELS[self.image_key], n_image, 3, 1, activation)
@@ -446,8 +446,6 @@ class DepthCompletionNet(nn.Module):
             if self.select:
                 candidates = self.candidates(inputs, scaffold) if candidates is None else candidates
                 channels.append(candidates[:, 1:])
-            if self.head == "lines":
-                channels.append(line_features(inputs["d"], self.base(scaffold), inputs.get(self.image_key)))
             inputs["d"] = torch.cat(channels, dim=1)
         height, width = next(iter(inputs.values())).shape[-2:]
         skips = {1: self._conv1(inputs)}

@@ -122,47 +122,6 @@ def line_candidates(sparse, scaffold):
     return torch.cat([scaffold, torch.where(neighbours > 0, neighbours, scaffold)], dim=1)
 
 
-N_LINE_FEATURES = 9  # the lines head's extra inputs (line_features)
-
-
-def line_features(sparse, scaffold, image=None):
-    """What the lines head needs to choose a line, as inputs a first convolution can compare pixel by pixel.
-
-    Args:
-        sparse: N x 1 x H x W LiDAR depth, metres (0 = no point).
-        scaffold: N x 1 x H x W metres (> 0), the scan-line fill.
-        image: N x C x H x W (0..255) or None.
-    Returns:
-        N x 9 x H x W: for the line above, below, second above and second below (``line_candidates``' order):
-        log(line depth / scaffold) (0 where there is none), then the image's mean absolute difference (0..1)
-        between the pixel and the line's pixel in its column (1 where there is none, 0 without an image), then
-        the pixel's place between the lines above and below (0 at the line above, 1 at the line below, 0.5
-        where one is missing). An edge between the pixel and one line shows as a large difference to that line.
-    """
-    import torch
-    from baselines.torch_fill import scan_line_rows_torch
-    joined, rows = scan_line_rows_torch(finite_depth(sparse.detach().float()))
-    height = joined.shape[-2]
-    inside = (rows >= 0) & (rows < height)
-    index = rows.clamp(0, height - 1).long()
-    depth = torch.gather(joined.unsqueeze(1).expand_as(rows), 2, index)
-    base = scaffold.detach().float()
-    log_ratio = torch.where(inside & (depth > 0), torch.log(depth.clamp(min=1e-3) / base), torch.zeros_like(depth))
-    if image is None:
-        colour = torch.zeros_like(log_ratio)
-    else:
-        pixels = image.detach().float() / 255.0
-        n_channels = pixels.shape[1]
-        colour = torch.cat([(pixels - torch.gather(pixels, 2, index[:, k:k + 1].expand(-1, n_channels, -1, -1)))
-                            .abs().mean(dim=1, keepdim=True) for k in range(rows.shape[1])], dim=1)
-        colour = torch.where(inside, colour, torch.ones_like(colour))
-    row = torch.arange(height, device=rows.device, dtype=torch.float32).reshape(1, 1, -1, 1)
-    above, below = rows[:, :1].float(), rows[:, 1:2].float()
-    place = ((row - above) / (below - above).clamp(min=1.0)).clamp(0.0, 1.0)
-    place = torch.where(inside[:, :1] & inside[:, 1:2], place, torch.full_like(place, 0.5))
-    return torch.cat([log_ratio, colour, place], dim=1).to(scaffold.dtype)
-
-
 def finite_depth(sparse):
     """The sparse depth (N x 1 x H x W metres) as the fill reads it: NaN, inf and negative values are no point (0)."""
     import torch

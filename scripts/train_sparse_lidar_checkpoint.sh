@@ -23,7 +23,7 @@ WORK=${1:-results/sparse_lidar}
 REAL=${2:-../shared/realdata}
 PY=${PYTHON:-.venv/bin/python}
 LIDAR=${LIDAR:-hdl64e}
-PRETRAIN_EPOCHS=${PRETRAIN_EPOCHS:-20}
+PRETRAIN_EPOCHS=${PRETRAIN_EPOCHS:-12}
 FINETUNE_EPOCHS=${FINETUNE_EPOCHS:-36}
 for path in "$REAL/udacity_sfnd_kitti" "$REAL/kitti_dc_gt"; do
   [ -d "$path" ] || { echo "train_sparse_lidar_checkpoint.sh: $path not found (SHARED_REALDATA = $REAL)" >&2; exit 2; }

@@ -153,25 +153,6 @@ def test_line_neighbours_are_the_two_scan_lines_above_and_below():
         assert neighbours[:, row].tolist() == values, row
 
 
-def test_line_features_compare_the_pixel_with_the_lines_above_and_below():
-    """log(line / scaffold), the image difference to each line's pixel in the column, the place between lines."""
-    from scaffold import N_LINE_FEATURES, line_features
-    d = torch.zeros(1, 1, 30, 5)
-    for row, depth in [(3, 10.0), (10, 20.0), (18, 30.0)]:
-        d[0, 0, row] = depth
-    scaffold = torch.full_like(d, 20.0)
-    image = torch.zeros(1, 3, 30, 5)
-    image[:, :, 14:] = 255.0  # an edge between the line at row 10 and the one at row 18
-    features = line_features(d, scaffold, image)[0, :, :, 2]
-    assert features.shape[0] == N_LINE_FEATURES
-    log_ratio, colour, place = features[:4], features[4:8], features[8]
-    torch.testing.assert_close(log_ratio[:, 12], torch.tensor([0.0, math.log(1.5), math.log(0.5), 0.0]))
-    assert colour[:, 12].tolist() == [0.0, 1.0, 0.0, 1.0]  # below / second below: across the edge, or none
-    assert colour[:, 16].tolist() == [1.0, 0.0, 1.0, 1.0]  # above: across the edge; second below: none
-    torch.testing.assert_close(place[[3, 6, 10, 14, 29]], torch.tensor([0.0, 3 / 7, 0.0, 0.5, 0.5]))
-    assert line_features(d, scaffold, None)[0, 4:8].abs().sum() == 0  # no image: no colour differences
-
-
 def test_untrained_lines_head_outputs_the_scan_line_fill_and_trains():
     from model import DepthCompletionNet
     net = DepthCompletionNet("rgbd", 18, width=8, scaffold="lines", scaffold_head="lines")
