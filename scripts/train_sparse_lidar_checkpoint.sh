@@ -56,7 +56,8 @@ fi
 OUT="$WORK/sparse_lidar_rgbd.pth"
 rm -f "$OUT"
 "$PY" scripts/export_checkpoint.py "$FINE/last.pth" "$OUT" \
-  --note "trained by scripts/train_sparse_lidar_checkpoint.sh: the KITTI-scale synthetic world ($LIDAR), then the real udacity_sfnd_kitti drive; no GT; thinned scan lines supervised by the dropped ones"
+  --note "trained by scripts/train_sparse_lidar_checkpoint.sh: the KITTI-scale synthetic world ($LIDAR), then the real \
+udacity_sfnd_kitti drive; no GT; thinned scan lines supervised by the dropped ones"
 "$PY" scripts/sparse_lidar_study.py --data-folder "$REAL/kitti_dc_gt" --checkpoints "$OUT" \
   --levels 8 16 32 64 --splits full select --out "$WORK/study_real"
 "$PY" scripts/sparse_lidar_study.py --data-folder "$DATA" --checkpoints "$OUT" "$PRE/last.pth" \
