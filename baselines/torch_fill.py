@@ -571,8 +571,8 @@ def _joined_lines(depth: torch.Tensor, see_through_window: int, line_width: int)
 
 
 def _lines_above_below(joined: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows (B x H x W int32) of the nearest joined-line pixel at or above each pixel (-1 = none) and at or below
-    it (H = none), per column."""
+    """Rows (B x H x W int32) of the nearest filled (> 0) pixel at or above each pixel (-1 = none) and at or below
+    it (H = none), per column (on the transposed map: the nearest filled columns left and right)."""
     height = joined.shape[-2]
     valid = joined > 0
     rows = torch.arange(height, device=joined.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
@@ -598,7 +598,7 @@ def scan_line_rows_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     batch, _, height, width = sparse.shape
     depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
     joined = _joined_lines(depth, see_through_window, line_width)
-    above, below = _lines_above_below(joined)
+    above, below = _lines_above_below(joined)  # nearest line rows at or above (-1 = none) / below (H = none)
     # the line before the line above: the nearest line pixel at or above the row above the line's top row
     above_of_row = torch.cat([torch.full_like(above[:, :1], -1), above[:, :-1]], dim=1)
     below_of_row = torch.cat([below[:, 1:], torch.full_like(below[:, :1], height)], dim=1)
@@ -673,8 +673,7 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     # columns no line reaches: the nearest filled column's depth, row by row (left on a tie)
     filled = out > 0
     cols = torch.arange(width, device=depth.device, dtype=torch.int32).reshape(1, 1, -1).expand_as(out)
-    left = -_cummin_last(torch.where(filled, -cols, 1))
-    right = _cummin_last(torch.where(filled, cols, width).flip(-1)).flip(-1)
+    left, right = (index.transpose(-1, -2) for index in _lines_above_below(out.transpose(-1, -2)))
     use_left = (left >= 0) & ((right >= width) | (cols - left <= right - cols))
     nearest = torch.where(use_left, torch.gather(out, 2, left.clamp(0, width - 1).long()),
                           torch.gather(out, 2, right.clamp(0, width - 1).long()))

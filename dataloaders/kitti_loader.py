@@ -589,6 +589,8 @@ class FrameDataset(Dataset):
         beam = arrays.get("beam")
         if spec.needs_beams and beam is None:
             beam = assign_beams_by_elevation(arrays["d"], K, self._lidar_from_camera(record))
+            if self.config.with_beam:  # kept (for the surviving points) rather than assigned again afterwards
+                arrays = {**arrays, "beam": beam}
         d = sparsify_depth(arrays["d"], spec, frame_rng(self.config.seed, record.name), beam, self.n_beams_total)
         out = {**arrays, "d": d}
         if "beam" in out:
