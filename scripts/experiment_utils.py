@@ -294,6 +294,30 @@ class Runner:
             raise RuntimeError(f"training run {name} failed (main.py exit code {rc})")
         return self._evaluate(name, train_argv, eval_argv, time.perf_counter() - start, val)
 
+    def extend(self, name: str, n_epochs: int, eval_args: Sequence[str], val: str) -> dict[str, Any]:
+        """Continue finished run ``name`` from its last checkpoint to ``n_epochs`` epochs (``main.py --resume
+        --epochs``: its learning-rate schedule goes on), then evaluate the new last checkpoint.
+
+        Returns:
+            the run's result dict (as ``train_and_evaluate``) with "n_epochs"; the training time adds up.
+        """
+        import main
+        run_dir = self.runs_dir / name
+        done = read_json(run_dir / "result.json")
+        start = time.perf_counter()
+        self.log(f"[extend] {name}: to {n_epochs} epochs")
+        rc = main.main(["--resume", str(run_dir / "last.pth"), "--epochs", str(n_epochs), "--no-progress",
+                        *split_speed_options(done["train_argv"])[1]])
+        if rc != 0:
+            raise RuntimeError(f"extending run {name} failed (main.py exit code {rc})")
+        eval_argv = ["--evaluate", str(run_dir / "last.pth"), *self.data, *eval_args, "--val", val,
+                     "--eval-out", str(run_dir / "eval")]
+        result = self._evaluate(name, done["train_argv"], eval_argv,
+                                done["wall_s"]["train"] + time.perf_counter() - start, val)
+        result["n_epochs"] = n_epochs
+        write_json(run_dir / "result.json", result)
+        return result
+
     def _evaluate(self, name: str, train_argv: list[str], eval_argv: list[str], train_s: float,
                   val: str) -> dict[str, Any]:
         """Evaluate run ``name``'s last checkpoint with ``eval_argv`` and write its result.json."""

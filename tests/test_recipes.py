@@ -1,6 +1,6 @@
 """The recipes (configs/*.toml, read by ``main.py --config``), the recorded checkpoint trainings
 (scripts/train_*.sh) and studies (experiments/study_kitti_scale_berhu.sh, study_real_drive_photo.sh,
-study_stereo_targets.sh, study_sparse_lidar_photo.sh): every main.py command in them is one main.py accepts,
+study_stereo_targets.sh, study_sparse_lidar_photo.sh, study_table3_selfsup.sh): every main.py command in them is one main.py accepts,
 and each recipe file gives
 exactly the options of the command line it replaced."""
 from __future__ import annotations
@@ -18,7 +18,7 @@ SCRIPTS_DIR, EXPERIMENTS_DIR, CONFIGS_DIR = REPO_ROOT / "scripts", REPO_ROOT / "
 # study_training_aids.sh builds its commands from a bash array: not parsed here
 SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), EXPERIMENTS_DIR / "study_kitti_scale_berhu.sh",
                   EXPERIMENTS_DIR / "study_real_drive_photo.sh", EXPERIMENTS_DIR / "study_stereo_targets.sh",
-                  EXPERIMENTS_DIR / "study_sparse_lidar_photo.sh"])
+                  EXPERIMENTS_DIR / "study_sparse_lidar_photo.sh", EXPERIMENTS_DIR / "study_table3_selfsup.sh"])
 CONFIGS = sorted(CONFIGS_DIR.glob("*.toml"))
 
 
@@ -175,3 +175,15 @@ def test_the_stereo_study_fine_tunes_with_berhu_and_l1_from_the_shipped_checkpoi
     assert sorted(a.criterion for a in runs) == ["berhu", "l1"]
     assert {str(a.init_from) for a in runs} == {"checkpoints/synthetic_kitti_scale_d_select.pth"}
     assert {(a.train_mode, a.lr, a.epochs, a.ema_decay) for a in runs} == {("dense", 1e-4, 30, 0.99)}
+
+
+def test_the_table3_self_supervised_study_changes_one_thing_of_the_cpu_recipe_per_run():
+    commands = main_commands((EXPERIMENTS_DIR / "study_table3_selfsup.sh").read_text())
+    trainings = [options.parse_args(argv) for argv in commands if "--config" in argv]
+    recipe = options.parse_args(["--config", str(CONFIGS_DIR / "table3_cpu_sparse_photo.toml")])
+    changed = []
+    for args in trainings:
+        diff = {k for k, v in vars(args).items() if v != getattr(recipe, k)} - \
+            {"config", "config_sha256", "seed", "threads", "workers", "no_progress", "pose_cache", "result_dir", "run_name"}
+        changed.append(sorted(diff))
+    assert changed == [["train_mode"], ["w_photo"], ["lr"], ["drop_input_points"], ["w_smooth"]]

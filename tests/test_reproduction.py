@@ -324,26 +324,81 @@ def test_convergence_rule_on_a_val_csv(tmp_path, capsys):
         convergence.main([str(tmp_path / "missing.csv")])
 
 
-def test_table3_findings_are_computed_from_the_numbers():
+def _table3_runs(rmse_by_region: dict[str, dict[str, list[float]]]):
+    """(jobs, runs) of reproduce_table3 with the given per-seed RMSE (mm) of each row in each region."""
     import reproduce_table3 as t3
-    rmse = {"photo": 5000, "sparse+photo": 3500, "sparse+photo+aids": 3000, "dense": 2500,
-            "photo+scaffold": 3100, "sparse+scaffold": 2900, "sparse+photo+scaffold": 2800,
-            "sparse+photo+scaffold+w10": 3000, "dense+scaffold": 2000}
-    runs = {key: {"results": {"gt": {"rmse": value}}} for key, value in rmse.items()}
+    all_jobs = t3.jobs([0, 1])
+    runs = {}
+    for row, seed, name in all_jobs:
+        index = 0 if seed == 0 else 1
+        runs[name] = {"results": {region: {"rmse": values[row.key][index], "mae": 1.0, "irmse": 1.0, "imae": 1.0}
+                                  for region, values in rmse_by_region.items()},
+                      "convergence": {"converged": seed == 0}}
+    return all_jobs, runs
+
+
+def test_table3_findings_and_verdict_are_computed_from_the_numbers():
+    import reproduce_table3 as t3
+    gt = {"photo": [5000, 5200], "sparse+photo": [3500, 3700], "dense": [2500, 2700],
+          "photo+scaffold": [3100], "sparse+scaffold": [0], "sparse+photo+scaffold": [2800], "dense+scaffold": [2000]}
+    top = {**gt, "sparse+photo": [2000, 2200], "dense": [2400, 2600]}
+    all_jobs, runs = _table3_runs({"gt": gt, "dense": gt, "top": top})
     baselines = {"results": {"ip_basic": {"gt": {"rmse": 3067}}, "nearest": {"gt": {"rmse": 3231}}}}
-    (line,) = t3.findings(runs, baselines)
-    assert "the paper's networks: the paper's ordering (photo worst, supervised best) holds" in line
-    assert "with the scaffold: the paper's ordering (photo worst, supervised best) holds" in line
-    assert "(w_photo 0.1) with the scaffold: sparse+photo vs sparse -3.4 % RMSE (earns its place)" in line
-    assert "(w_photo 10) with the scaffold: sparse+photo vs sparse +3.4 % RMSE (does not help)" in line
-    assert "IP-Basic 3067 mm is beaten by " in line and "photometric only 5000" in line
-    beaten = line.split("IP-Basic 3067 mm is beaten by ")[1].split(";")[0]
+    a, b, c = t3.findings(all_jobs, runs, baselines)
+    assert "mean RMSE supervised + scaffold, L1 2000 < supervised 2600 < self-supervised + scaffold 2800" in a
+    assert "the paper's network: the paper's ordering (photo worst, supervised best) holds" in a
+    assert "with the scaffold: the paper's ordering (photo worst, supervised best) holds" in a
+    beaten = a.split("IP-Basic 3067 mm is beaten by ")[1].split(";")[0]
     assert "photometric only + scaffold" not in beaten and "supervised + scaffold" in beaten
-    runs["sparse+photo+scaffold"]["results"]["gt"]["rmse"] = 2950
-    runs["photo+scaffold"]["results"]["gt"]["rmse"] = 2000
-    (line,) = t3.findings(runs, baselines)
-    assert "with the scaffold: the paper's ordering (photo worst, supervised best) does NOT hold" in line
-    assert "(w_photo 0.1) with the scaffold: sparse+photo vs sparse +1.7 % RMSE (does not help)" in line
+    assert "the paper's network: the paper's ordering (photo worst, supervised best) does NOT hold" in c
+    assert "self-supervised / supervised = 0.84 (on (a) 1.38): the gap shrinks" in c
+    verdict = t3.verdict(all_jobs, runs)
+    assert verdict.startswith("With the paper's network and loss trained to convergence (3 of 6 runs pass")
+    assert "holds on the semi-dense GT, holds on the dense GT, full frame, does NOT hold on the dense GT, top" in verdict
+    assert "the semi-dense GT under-rates self-supervision there, and self-supervision beats supervision" in verdict
+    rows = {cells[0]: cells for cells in t3.rows_for("gt", all_jobs, runs, {"results": {k: {} for k in xu.BASELINES}},
+                                                      True)}
+    assert rows["photometric only"][1:4] == ["2", "5100 ± 100", "1 ± 0"] and rows["photometric only"][-1] == "1901"
+    assert rows["supervised + scaffold, L1 (ours)"][1:3] == ["1", "2000"]
+
+
+def test_table3_convergence_rule_and_steps_to_convergence(tmp_path):
+    import reproduce_table3 as t3
+    path = tmp_path / "val.csv"
+    rmse = [9000, 5000, 4000, 3100, 3050, 3000, 3020, 3010]
+    path.write_text("epoch,step,rmse\n" + "".join(f"{i},{50 * (i + 1)},{v}\n" for i, v in enumerate(rmse)))
+    conv = t3.run_convergence(path, 0.03)
+    assert conv["converged"] and conv["tail_spread"] == pytest.approx(10 / 3010)  # the last 2 of 8
+    assert conv["steps_to_converge"] == 250 and conv["steps"][-1] == 400  # from 3050 on (3100 is 3.3 % above 3000)
+    path.write_text("epoch,step,rmse\n0,50,9000\n1,100,5000\n2,150,4000\n3,200,3000\n")
+    conv = t3.run_convergence(path, 0.03)
+    assert not conv["converged"] and conv["steps_to_converge"] is None and conv["tail_spread"] == pytest.approx(1 / 3)
+
+
+def test_table3_parts_run_every_run_once_and_every_row_has_both_recipes():
+    import options
+    import reproduce_table3 as t3
+    all_jobs = t3.jobs([0, 1])
+    names = [name for _, _, name in all_jobs]
+    assert len(names) == len(set(names)) == 9  # 3 paper rows x 2 seeds + 3 scaffold rows
+    parts = [[name for i, (_, _, name) in enumerate(all_jobs) if i % 2 == part] for part in (0, 1)]
+    assert sorted(parts[0] + parts[1]) == sorted(names)
+    assert t3.parse_part("1/2") == (1, 2)
+    for bad in ("2/2", "1", "a/b", "-1/2"):
+        with pytest.raises(ValueError):
+            t3.parse_part(bad)
+    shared = set()
+    for row in t3.ROWS:
+        cpu, paper = (vars(options.parse_args(["--config", str(t3.recipe_path(row, s))])) for s in ("cpu", "paper"))
+        for args in (cpu, paper):  # the same training method at both scales
+            assert (args["train_mode"], args["input"], args["scaffold"]) == \
+                (paper["train_mode"], "rgbd", "none" if row.paper_network else "ipbasic")
+            if "photo" in args["train_mode"]:
+                assert (args["w_photo"], args["w_smooth"]) == (0.1, 0.1)  # the paper's weights
+        assert (paper["layers"], paper["width"], paper["epochs"]) == (34, 64, 12)
+        assert (cpu["layers"], cpu["width"]) == (18, 16)
+        shared.add((cpu["epochs"], cpu["lr_step"], tuple(cpu["crop"]), cpu["max_val_samples"], cpu["batch_size"]))
+    assert len(shared) == 1  # one budget for every row (recipe_value reads it from the first)
 
 
 def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes(tiny_root, tmp_path):
