@@ -426,6 +426,11 @@ def test_runner_skips_finished_runs_and_re_evaluates_when_the_evaluation_changes
     base = runner.baselines("fills", [*common, "--crop", "0", "0"], val="select")
     assert runner.baselines("fills", [*common, "--crop", "0", "0"], val="select") == base
     assert runner.baselines("fills", [*common, "--crop", "32", "64"], val="select")["argv"][-4:-2] == ["32", "64"]
+    longer = runner.extend("tiny", 2, [*common, "--crop", "32", "64"], val="select")  # the run goes on: epoch 1
+    assert logged[-2] == "[extend] tiny: to 2 epochs" and longer["n_epochs"] == 2
+    assert longer["train_argv"] == other_seed["train_argv"] and longer["wall_s"]["train"] > other_seed["wall_s"]["train"]
+    assert len((tmp_path / "runs" / "tiny" / "val.csv").read_text().splitlines()) == 1 + 2
+    assert xu.read_json(tmp_path / "runs" / "tiny" / "result.json")["n_epochs"] == 2
 
 
 def test_ablation_paper_column_follows_the_scale_rows():
