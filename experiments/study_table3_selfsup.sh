@@ -11,7 +11,7 @@
 #   lr5e-4      --lr 5e-4: a quarter of the learning rate
 #   drop05      --drop-input-points 0.5: half of each sample's LiDAR points hidden from the input and still
 #               scored, so the sparse term can no longer be met by passing the input through
-#   smooth0     --w-smooth 0: no smoothness term
+# One option changed per run, nothing else.     
 # Then experiments/selfsup_diagnosis.py splits each network's error against the semi-dense GT into the input
 # LiDAR's pixels and the GT pixels between them, beside the table's photo / sparse+photo / dense runs of seed 0
 # (TABLE3_RUNS, default results/reproduction/table3-cpu/runs). ~10-14 min per run on one of the 2 cores.
@@ -41,10 +41,9 @@ run sparse -m sparse
 run w_photo1 --w-photo 1
 run lr5e-4 --lr 5e-4
 run drop05 --drop-input-points 0.5
-run smooth0 --w-smooth 0
 
 echo "last checkpoints, whole frame, 50 frames (RMSE / MAE mm): semi-dense GT | dense GT | top region"
-for study in sparse w_photo1 lr5e-4 drop05 smooth0; do
+for study in sparse w_photo1 lr5e-4 drop05; do
   "$PY" - "$study" "$WORK/runs/$study/eval/eval_last_select.json" <<'EOF'
 import json, sys
 name, path = sys.argv[1:]
@@ -56,5 +55,5 @@ checkpoints=()
 for row in photo sparse_photo dense; do
   [ -f "$TABLE3/$row-s0/last.pth" ] && checkpoints+=(--checkpoint "$TABLE3/$row-s0/last.pth")
 done
-for study in sparse w_photo1 lr5e-4 drop05 smooth0; do checkpoints+=(--checkpoint "$WORK/runs/$study/last.pth"); done
+for study in sparse w_photo1 lr5e-4 drop05; do checkpoints+=(--checkpoint "$WORK/runs/$study/last.pth"); done
 "$PY" experiments/selfsup_diagnosis.py "${checkpoints[@]}" --max-val-samples 50

@@ -186,4 +186,20 @@ def test_the_table3_self_supervised_study_changes_one_thing_of_the_cpu_recipe_pe
         diff = {k for k, v in vars(args).items() if v != getattr(recipe, k)} - \
             {"config", "config_sha256", "seed", "threads", "workers", "no_progress", "pose_cache", "result_dir", "run_name"}
         changed.append(sorted(diff))
-    assert changed == [["train_mode"], ["w_photo"], ["lr"], ["drop_input_points"], ["w_smooth"]]
+    assert changed == [["train_mode"], ["w_photo"], ["lr"], ["drop_input_points"]]
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS_DIR.glob("table3_*.toml")), ids=lambda path: path.name)
+def test_every_table3_recipe_trains(path, tmp_path_factory, tmp_path):
+    """Each row's recipe, at either scale, trains a step on the tiny set (sizes overridden, the rest as written:
+    mode, loss weights, scaffold, criterion, schedule)."""
+    import main
+    from tests.test_main import tiny_args, tiny_dataset_root
+    root = tiny_dataset_root(tmp_path_factory)
+    argv = ["--config", str(path), *tiny_args(root, tmp_path, "--width", "8", "--epochs", "1", "-b", "2",
+                                              "--max-train-samples", "2", "--max-val-samples", "2", "--crop", "32",
+                                              "64", "--no-tensorboard", "--vis-samples", "0", "--run-name", "r")]
+    assert main.main(argv) == 0
+    saved = options.parse_args(["--config", str(path)])
+    trained = (tmp_path / "r" / "train.csv").read_text().splitlines()
+    assert len(trained) == 2 and float(trained[1].split(",")[2]) == saved.lr  # one epoch at the recipe's lr
