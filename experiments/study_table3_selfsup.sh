@@ -11,7 +11,7 @@
 #   lr5e-4      --lr 5e-4: a quarter of the learning rate
 #   drop05      --drop-input-points 0.5: half of each sample's LiDAR points hidden from the input and still
 #               scored, so the sparse term can no longer be met by passing the input through
-# One option changed per run, nothing else.     
+# One option changed per run, nothing else.
 # Then experiments/selfsup_diagnosis.py splits each network's error against the semi-dense GT into the input
 # LiDAR's pixels and the GT pixels between them, beside the table's photo / sparse+photo / dense runs of seed 0
 # (TABLE3_RUNS, default results/reproduction/table3-cpu/runs). ~10-14 min per run on one of the 2 cores.

@@ -2,9 +2,11 @@
 
     python scripts/convergence.py results/RUN/val.csv [--metric rmse] [--tolerance 0.03]
 
-Rule: over the last quarter of the epochs (at least 2), the validation metric stays within
-``--tolerance`` (relative) of its smallest value there. Prints the curve and the verdict; exits 0
-either way (a verdict, not a test), 2 on a missing or empty file.
+Rule (converged): the mean validation metric of the last quarter of the epochs (at least 2) is within
+``--tolerance`` (relative) of the mean of the quarter before it: no trend left. Also printed: the spread
+of the last quarter ((max - min) / min), the epoch-to-epoch noise of the validation, which a converged
+run can exceed (a small validation set, a loss without a fixed scale). Prints the curve and the
+verdict; exits 0 either way (a verdict, not a test), 2 on a missing or empty file.
 """
 from __future__ import annotations
 
@@ -19,6 +21,15 @@ def spread(values: list[float]) -> tuple[list[float], float]:
     """(the last quarter of ``values``, at least 2; its (max - min) / min)."""
     tail = values[-max(2, len(values) // 4):]
     return tail, (max(tail) - min(tail)) / min(tail)
+
+
+def trend(values: list[float]) -> float | None:
+    """mean(last quarter) / mean(the quarter before) - 1 (quarters of at least 2 values); None below 4 values."""
+    n_tail = max(2, len(values) // 4)
+    if len(values) < 2 * n_tail:
+        return None
+    last, before = values[-n_tail:], values[-2 * n_tail:-n_tail]
+    return (sum(last) / n_tail) / (sum(before) / n_tail) - 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,9 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     if not all(math.isfinite(v) and v > 0 for v in values):
         parser.error(f"{args.val_csv}: {args.metric} must be finite and > 0 in every epoch, got {values}")
     tail, rel = spread(values)
+    change = trend(values)
     print(f"val {args.metric} per epoch: {', '.join(f'{v:.0f}' for v in values)}")
-    verdict = "converged" if rel < args.tolerance else "NOT converged"
-    print(f"last quarter ({len(tail)} epochs): spread {100 * rel:.1f} % -> {verdict} (rule: < {100 * args.tolerance:g} %)")
+    if change is None:
+        print(f"fewer than 4 epochs: no trend to measure -> NOT converged (spread of the last {len(tail)}: "
+              f"{100 * rel:.1f} %)")
+        return 0
+    verdict = "converged" if abs(change) < args.tolerance else "NOT converged"
+    print(f"last quarter ({len(tail)} epochs) against the quarter before: mean {100 * change:+.1f} % -> {verdict} "
+          f"(rule: within {100 * args.tolerance:g} %); spread of the last quarter {100 * rel:.1f} %")
     return 0
 
 

@@ -12,8 +12,8 @@ photometric + smoothness) and supervised (``-m dense``: semi-dense GT), the pape
 selection beside the classical fills, in three regions of the synthetic set: (a) the semi-dense GT (the
 paper's protocol), (b) the dense GT over the whole frame, (c) the dense GT above the topmost semi-dense GT
 row, where the paper argues (a) underrates self-supervision. Each run's per-epoch validation RMSE is
-checked against the convergence rule of scripts/convergence.py (within ``--tolerance`` over the last
-quarter of the epochs); a run that fails it goes on for one more learning-rate stage, up to
+checked against the convergence rule of scripts/convergence.py (the mean of the last quarter of the
+epochs within ``--tolerance`` of the quarter's before); a run that fails it goes on for one more learning-rate stage, up to
 ``--max-extra-stages``. Writes OUT/results/table3.md (+ table3.json).
 
 Re-running skips finished runs and resumes an interrupted one from its last checkpoint. ``--part I/N``
@@ -86,8 +86,8 @@ def build_parser():
     parser.add_argument("--n-seeds", type=int, default=2,
                         help="seeds of each paper row: --seed, --seed + 1, ... (default 2)")
     parser.add_argument("--tolerance", type=float, default=0.03,
-                        help="convergence rule: relative spread of the validation RMSE over the last quarter of "
-                             "the epochs (default 0.03)")
+                        help="convergence rule: largest relative change of the mean validation RMSE from the "
+                             "quarter of the epochs before the last to the last (default 0.03)")
     parser.add_argument("--max-extra-stages", type=int, default=1,
                         help="a run that fails the rule goes on for one more learning-rate stage (the recipe's "
                              "--lr-step epochs at half the learning rate), at most this many times (default 1)")
@@ -187,24 +187,29 @@ def recipe_value(dest: str, scale: str):
 
 
 def run_convergence(val_csv: Path, tolerance: float) -> dict:
-    """The convergence rule on a run's per-epoch validation RMSE.
+    """The convergence rule (scripts/convergence.py) on a run's per-epoch validation RMSE.
 
     Returns:
-        {"rmse": [per epoch, mm], "steps": [training steps at each epoch's end], "tail_spread": relative
-        spread over the last quarter, "converged": tail_spread < tolerance, "steps_to_converge": the
-        step count from which the RMSE stays within ``tolerance`` to the end (None when not converged)}.
+        {"rmse": [per epoch, mm], "steps": [training steps at each epoch's end], "trend": mean of the last
+        quarter / mean of the quarter before - 1, "tail_spread": (max - min) / min over the last quarter
+        (the validation's epoch-to-epoch noise), "converged": |trend| < tolerance, "steps_to_converge":
+        the steps at the end of the first quarter-long window from which every later window's mean stays
+        within ``tolerance`` of the last quarter's (None when not converged)}.
     """
     with val_csv.open(newline="") as handle:
         rows = [r for r in csv.DictReader(handle) if r.get("rmse") not in (None, "", "nan")]
     rmse, steps = [float(r["rmse"]) for r in rows], [int(float(r["step"])) for r in rows]
-    if len(rmse) < 2 or not all(math.isfinite(v) for v in rmse):
-        return {"rmse": rmse, "steps": steps, "tail_spread": None, "converged": False, "steps_to_converge": None}
+    change = convergence.trend(rmse) if all(math.isfinite(v) for v in rmse) else None
+    if change is None:
+        return {"rmse": rmse, "steps": steps, "trend": None, "tail_spread": None, "converged": False,
+                "steps_to_converge": None}
     _, rel = convergence.spread(rmse)
-    first = next(i for i in range(len(rmse)) if (max(rmse[i:]) - min(rmse[i:])) / min(rmse[i:]) < tolerance
-                 or i == len(rmse) - 1)
-    converged = rel < tolerance
-    return {"rmse": rmse, "steps": steps, "tail_spread": rel, "converged": converged,
-            "steps_to_converge": steps[first] if converged else None}
+    n_tail = max(2, len(rmse) // 4)
+    means = [sum(rmse[i:i + n_tail]) / n_tail for i in range(len(rmse) - n_tail + 1)]
+    first = next(i for i in range(len(means)) if all(abs(m / means[-1] - 1) < tolerance for m in means[i:]))
+    converged = abs(change) < tolerance
+    return {"rmse": rmse, "steps": steps, "trend": change, "tail_spread": rel, "converged": converged,
+            "steps_to_converge": steps[first + n_tail - 1] if converged else None}
 
 
 def row_runs(row: Row, all_jobs, runs: dict) -> list[dict]:
@@ -248,10 +253,11 @@ def convergence_rows(all_jobs, runs: dict, tolerance: float) -> list[list[str]]:
     for row, seed, name in all_jobs:
         conv = runs[name]["convergence"]
         tail = conv["rmse"][-max(2, len(conv["rmse"]) // 4):]
-        verdict = ("-" if conv["tail_spread"] is None else
-                   f"{'pass' if conv['converged'] else 'FAIL'} ({100 * conv['tail_spread']:.1f} %)")
+        verdict = "-" if conv["trend"] is None else \
+            f"{'pass' if conv['converged'] else 'FAIL'} ({100 * conv['trend']:+.1f} %)"
+        noise = "-" if conv["tail_spread"] is None else f"{100 * conv['tail_spread']:.1f} %"
         table.append([row.title, str(seed), str(conv["steps"][-1] if conv["steps"] else "-"),
-                      ", ".join(f"{v:.0f}" for v in tail), verdict,
+                      ", ".join(f"{v:.0f}" for v in tail), verdict, noise,
                       str(conv["steps_to_converge"] or "-"), f"{runs[name]['wall_s']['train'] / 60:.1f}"])
     return table
 
@@ -325,6 +331,8 @@ def write_table(folder: Path, all_jobs, runs: dict, baselines: dict, pnp: dict, 
                         for r in ROWS)
     lines = [f"# Table 3 -- training methods at convergence ({args.scale} scale)", "",
              verdict(all_jobs, runs), "",
+             "Why the paper's self-supervised row ranks below photometric only here, measured: "
+             "[docs/reproduction.md](../reproduction.md#why-self-supervised-loses-to-photometric-only-here).", "",
              f"Recipes: {recipes}. RMSE / MAE in mm (mean ± half the range over the seeds), iRMSE / iMAE in "
              "1/km (mean); mean over the validation frames of per-frame metrics; each network is its run's last "
              "checkpoint (no selection on the validation set).", "",
@@ -338,10 +346,13 @@ def write_table(folder: Path, all_jobs, runs: dict, baselines: dict, pnp: dict, 
                   "## (c) against the dense ground truth, top region only (above the first semi-dense GT row)", "",
                   xu.markdown_table(headers, rows_for("top", all_jobs, runs, baselines, False)), ""]
     lines += ["## Convergence", "",
-              f"Rule (scripts/convergence.py): the per-epoch validation RMSE (semi-dense GT, training crop) stays "
-              f"within {100 * args.tolerance:g} % of its smallest value over the last quarter of the epochs. "
-              "Steps to convergence: the first epoch's step count from which that holds to the end.", "",
-              xu.markdown_table(["run", "seed", "steps", "val RMSE, last quarter", "rule (spread)",
+              f"Rule (scripts/convergence.py): the mean per-epoch validation RMSE (semi-dense GT, training crop, "
+              f"{n_frames} frames) of the last quarter of the epochs is within {100 * args.tolerance:g} % of the "
+              "quarter's before (rule column: that change); a run that fails goes on for one more learning-rate "
+              "stage. Spread: (max - min) / min over the last quarter, the validation's epoch-to-epoch noise. Steps "
+              "to convergence: the end of the first quarter-long window from which every later window's mean stays "
+              f"within {100 * args.tolerance:g} % of the last quarter's.", "",
+              xu.markdown_table(["run", "seed", "steps", "val RMSE, last quarter", "rule (trend)", "spread",
                                  "steps to convergence", "train min"],
                                 convergence_rows(all_jobs, runs, args.tolerance)), ""]
     rate = "-" if pnp["n_pairs"] == 0 else f"{100 * pnp['rate']:.1f} %"

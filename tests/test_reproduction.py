@@ -313,13 +313,16 @@ def test_every_ablation_row_has_its_paper_table2_cell():
 def test_convergence_rule_on_a_val_csv(tmp_path, capsys):
     import convergence
     assert convergence.spread([10.0, 5.0, 4.0, 4.1])[1] == pytest.approx(0.025)
+    assert convergence.trend([10.0, 5.0, 4.0, 4.1]) == pytest.approx(8.1 / 15 - 1)
+    assert convergence.trend([5.0, 4.0, 4.1]) is None  # no quarter before the last
     path = tmp_path / "val.csv"
     path.write_text("epoch,rmse\n0,3000\n1,2500\n2,2400\n3,2300\n4,2290\n5,2280\n6,2000\n7,2010\n")
     assert convergence.main([str(path)]) == 0
-    assert "spread 0.5 % -> converged" in capsys.readouterr().out
-    path.write_text("epoch,rmse\n0,3000\n1,2500\n2,2400\n3,2000\n")
+    assert "mean -12.3 % -> NOT converged" in capsys.readouterr().out  # 2005 against 2285: still falling
+    path.write_text("epoch,rmse\n0,3000\n1,2500\n2,2100\n3,1900\n4,2100\n5,1900\n6,2150\n7,1850\n")
     convergence.main([str(path)])
-    assert "NOT converged" in capsys.readouterr().out
+    out = capsys.readouterr().out  # noisy (16 % spread) but flat: converged
+    assert "mean +0.0 % -> converged" in out and "spread of the last quarter 16.2 %" in out
     with pytest.raises(SystemExit):
         convergence.main([str(tmp_path / "missing.csv")])
 
@@ -368,11 +371,15 @@ def test_table3_convergence_rule_and_steps_to_convergence(tmp_path):
     rmse = [9000, 5000, 4000, 3100, 3050, 3000, 3020, 3010]
     path.write_text("epoch,step,rmse\n" + "".join(f"{i},{50 * (i + 1)},{v}\n" for i, v in enumerate(rmse)))
     conv = t3.run_convergence(path, 0.03)
-    assert conv["converged"] and conv["tail_spread"] == pytest.approx(10 / 3010)  # the last 2 of 8
-    assert conv["steps_to_converge"] == 250 and conv["steps"][-1] == 400  # from 3050 on (3100 is 3.3 % above 3000)
+    assert conv["converged"] and conv["trend"] == pytest.approx(3015 / 3025 - 1)
+    assert conv["tail_spread"] == pytest.approx(10 / 3010)  # the last 2 of 8
+    # windows of 2: ..., (4000, 3100) 3550, (3100, 3050) 3075 (+2.0 % of 3015), ...: from the window ending at step 250
+    assert conv["steps_to_converge"] == 250 and conv["steps"][-1] == 400
     path.write_text("epoch,step,rmse\n0,50,9000\n1,100,5000\n2,150,4000\n3,200,3000\n")
     conv = t3.run_convergence(path, 0.03)
-    assert not conv["converged"] and conv["steps_to_converge"] is None and conv["tail_spread"] == pytest.approx(1 / 3)
+    assert not conv["converged"] and conv["steps_to_converge"] is None and conv["trend"] == pytest.approx(-0.5)
+    path.write_text("epoch,step,rmse\n0,50,9000\n1,100,5000\n")
+    assert t3.run_convergence(path, 0.03)["trend"] is None
 
 
 def test_table3_parts_run_every_run_once_and_every_row_has_both_recipes():
