@@ -261,8 +261,7 @@ class Runner:
         run_dir = self.runs_dir / name
         result_path = run_dir / "result.json"
         last = run_dir / "last.pth"
-        eval_argv = ["--evaluate", str(last), *self.data, *eval_args, "--val", val,
-                     "--eval-out", str(run_dir / "eval")]
+        eval_argv = self._eval_argv(name, eval_args, val)
         train_argv = [*self.data, *train_args, "--val", val, "--result-dir", str(self.runs_dir), "--run-name", name]
         argv_path = self.runs_dir / f".{name}.train_argv.json"  # what the run folder is trained with (beside it:
         # main.py names a run folder that exists otherwise)
@@ -276,7 +275,8 @@ class Runner:
                 return done
             else:
                 self.log(f"[re-evaluate] {name}: the evaluation options changed")
-                return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val)
+                return self._evaluate(name, done["train_argv"], eval_argv, done["wall_s"]["train"], val,
+                                      done.get("n_epochs"))
         import main
         start = time.perf_counter()
         legacy = trained_with is None and not argv_path.exists()  # a run folder of an older version: resume it
@@ -310,17 +310,19 @@ class Runner:
                         *split_speed_options(done["train_argv"])[1]])
         if rc != 0:
             raise RuntimeError(f"extending run {name} failed (main.py exit code {rc})")
-        eval_argv = ["--evaluate", str(run_dir / "last.pth"), *self.data, *eval_args, "--val", val,
-                     "--eval-out", str(run_dir / "eval")]
-        result = self._evaluate(name, done["train_argv"], eval_argv,
-                                done["wall_s"]["train"] + time.perf_counter() - start, val)
-        result["n_epochs"] = n_epochs
-        write_json(run_dir / "result.json", result)
-        return result
+        return self._evaluate(name, done["train_argv"], self._eval_argv(name, eval_args, val),
+                              done["wall_s"]["train"] + time.perf_counter() - start, val, n_epochs)
+
+    def _eval_argv(self, name: str, eval_args: Sequence[str], val: str) -> list[str]:
+        """main.py command line evaluating run ``name``'s last checkpoint into its eval/ folder."""
+        run_dir = self.runs_dir / name
+        return ["--evaluate", str(run_dir / "last.pth"), *self.data, *eval_args, "--val", val,
+                "--eval-out", str(run_dir / "eval")]
 
     def _evaluate(self, name: str, train_argv: list[str], eval_argv: list[str], train_s: float,
-                  val: str) -> dict[str, Any]:
-        """Evaluate run ``name``'s last checkpoint with ``eval_argv`` and write its result.json."""
+                  val: str, n_epochs: int | None = None) -> dict[str, Any]:
+        """Evaluate run ``name``'s last checkpoint with ``eval_argv`` and write its result.json (with
+        "n_epochs" when the run was extended, ``extend``)."""
         import main
         run_dir = self.runs_dir / name
         result_path = run_dir / "result.json"
@@ -334,6 +336,8 @@ class Runner:
         result = {"name": name, "train_argv": train_argv, "eval_argv": eval_argv,
                   "wall_s": {"train": round(train_s, 1), "eval": round(eval_s, 1)},
                   "n_samples": record["n_samples"], "results": record["results"]["model"]}
+        if n_epochs is not None:
+            result["n_epochs"] = n_epochs
         write_json(result_path, result)
         self.log(f"[done] {name}: rmse {fmt(result['results'].get('gt', {}).get('rmse'))} mm, "
                  f"train {train_s:.0f} s, eval {eval_s:.0f} s")

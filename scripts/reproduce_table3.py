@@ -113,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     runner = xu.Runner(out, xu.data_args(args.scale, args.data_folder, args.cache_dir))
     pose_cache = args.pose_cache or out / "pose_cache"
     train_extra, eval_args = scale_options(args)
+    budget = (args.epochs or recipe_value("epochs", args.scale), recipe_value("lr_step", args.scale))
     seeds = [args.seed + i for i in range(args.n_seeds)]
     all_jobs = jobs(seeds)
     runs = {}
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         train = ["--config", str(recipe_path(row, args.scale)), "--seed", str(seed), "--pose-cache", str(pose_cache),
                  *train_extra]
-        runs[name] = train_to_convergence(runner, name, train, eval_args, args)
+        runs[name] = train_to_convergence(runner, name, train, eval_args, budget, args)
     if part[0] == 0:
         baselines = runner.baselines("baselines", eval_args, val="select")
     missing = [name for _, _, name in all_jobs if not (out / "runs" / name / "result.json").is_file()]
@@ -160,13 +161,14 @@ def scale_options(args) -> tuple[list[str], list[str]]:
     return train, evaluate
 
 
-def train_to_convergence(runner: xu.Runner, name: str, train: list[str], eval_args: list[str], args) -> dict:
+def train_to_convergence(runner: xu.Runner, name: str, train: list[str], eval_args: list[str],
+                         budget: tuple[int, int | None], args) -> dict:
     """Train run ``name`` (its recipe, ``train``); while it fails the convergence rule, continue it by one more
     learning-rate stage (the recipe's ``--lr-step`` epochs, the learning rate halved once more), at most
-    ``--max-extra-stages`` times. Returns its result with "convergence" (``run_convergence``)."""
+    ``--max-extra-stages`` times. ``budget``: (the recipe's epochs, its --lr-step or None). Returns its result
+    with "convergence" (``run_convergence``)."""
     result = runner.train_and_evaluate(name, train, eval_args, val="select")
-    n_recipe = args.epochs or recipe_value("epochs", args.scale)
-    stage = recipe_value("lr_step", args.scale) or n_recipe
+    n_recipe, stage = budget[0], budget[1] or budget[0]
     cap = n_recipe + args.max_extra_stages * stage
     val_csv = runner.runs_dir / name / "val.csv"
     conv = run_convergence(val_csv, args.tolerance)
