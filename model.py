@@ -89,7 +89,7 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0,
                  init_std: float = 1e-3, init_depth: float = 0.0, scaffold: str = "none",
-                 scaffold_head: str = "residual") -> dict[str, Any]:
+                 scaffold_head: str = "residual", head_residual: bool = True) -> dict[str, Any]:
     """Validate the constructor arguments and return them as a plain JSON-able dict.
 
     ``width`` = None is resolved here (32 for modality "d", else 64), so the dict is explicit.
@@ -127,12 +127,14 @@ def model_config(modality: str = "rgbd", layers: int = 34, width: int | None = N
         raise ValueError(f"scaffold_head must be one of {SCAFFOLD_HEADS}, got {scaffold_head!r}")
     if scaffold_head != "residual" and scaffold == "none":
         raise ValueError(f"scaffold_head {scaffold_head!r} refines a scaffold: scaffold 'none' has none")
+    if not isinstance(head_residual, bool):
+        raise ValueError(f"head_residual must be a bool, got {head_residual!r}")
     return {"modality": modality, "layers": int(layers), "width": int(width),
             "depth_fraction": float(depth_fraction), "skip": bool(skip), "pairs": int(pairs),
             "maxpool": bool(maxpool), "dropout": float(dropout), "activation": activation,
             "min_depth": float(min_depth), "output_scale": float(output_scale),
             "init_std": float(init_std), "init_depth": float(init_depth), "scaffold": scaffold,
-            "scaffold_head": scaffold_head}
+            "scaffold_head": scaffold_head, "head_residual": head_residual}
 
 
 def _split_channels(width: int, depth_fraction: float) -> tuple[int, int]:
@@ -249,6 +251,10 @@ class DepthCompletionNet(nn.Module):
             are extra depth inputs, through a softmax and a gate; the untrained network still
             outputs the fill exactly), or "lines" (the same softmax and gate over the depths of the two
             scan lines above and the two below each pixel, ``scaffold.line_candidates``: sparse LiDARs).
+        head_residual: with the select or lines head, False drops its log-depth residual ``r`` (the output is the
+            gated blend of the candidates alone; the channel stays, so weights load either way). Why: on real
+            frames a residual learned in a few hundred steps adds a ~1 % depth noise everywhere, which costs the
+            fill's MAE at 64 lines 40 % (docs/sparse_lidar.md).
     """
 
     # where the scaffold is filled (scaffold.FILL_BACKENDS), not part of the network's config: the deployed module
@@ -259,13 +265,14 @@ class DepthCompletionNet(nn.Module):
                  depth_fraction: float = 0.25, skip: bool = True, pairs: int = 5,
                  maxpool: bool = False, dropout: float = 0.0, activation: str = "leaky_relu",
                  min_depth: float = 0.9, output_scale: float = 100.0, init_std: float = 1e-3,
-                 init_depth: float = 0.0, scaffold: str = "none", scaffold_head: str = "residual"):
+                 init_depth: float = 0.0, scaffold: str = "none", scaffold_head: str = "residual",
+                 head_residual: bool = True):
         super().__init__()
         cfg = model_config(modality=modality, layers=layers, width=width,
                            depth_fraction=depth_fraction, skip=skip, pairs=pairs, maxpool=maxpool,
                            dropout=dropout, activation=activation, min_depth=min_depth,
                            output_scale=output_scale, init_std=init_std, init_depth=init_depth,
-                           scaffold=scaffold, scaffold_head=scaffold_head)
+                           scaffold=scaffold, scaffold_head=scaffold_head, head_residual=head_residual)
         self._config = cfg
         self.modality = modality
         self.image_key = _image_key(modality)
@@ -277,6 +284,7 @@ class DepthCompletionNet(nn.Module):
         self.scaffold = cfg["scaffold"]
         self.head = cfg["scaffold_head"]
         self.select = self.head != "residual"  # select / lines: a softmax over candidate depths
+        self.head_residual = cfg["head_residual"]
         self.scaffold_floor = max(cfg["init_depth"], cfg["min_depth"], 1e-3)  # metres, where the fill is empty
         w, act = cfg["width"], activation
         # Total downsampling factor: conv3..conv(P+1) halve each (P - 1 of them), max-pool once more.
@@ -475,7 +483,7 @@ class DepthCompletionNet(nn.Module):
         else:
             base = self.base(scaffold)
             if self.select:
-                depth = select_depth(base, candidates, raw.float())
+                depth = select_depth(base, candidates, raw.float(), residual=self.head_residual)
             else:
                 depth = apply_residual(base, raw.float())
             return depth if self.training else depth.clamp(min=self.min_depth)  # exact: the fill itself

@@ -227,6 +227,9 @@ def _add_model_options(group) -> None:
                             "fill), which lets it move object boundaries the fill smears; lines = the same over "
                             "the depths of the two scan lines above and the two below each pixel (for sparse "
                             "LiDARs: the image tells which line's surface a pixel between them belongs to)")
+    group.add_argument("--no-head-residual", action="store_true",
+                       help="with --scaffold-head select or lines: no log-depth residual, the output is the gated "
+                            "blend of the candidate depths alone (may differ from an --init-from checkpoint's)")
 
 
 def _init_depth(text: str) -> float | str:
@@ -562,6 +565,10 @@ def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
     if args.scaffold != "none" and "d" not in args.input:
         raise ValueError(f"--scaffold {args.scaffold} fills the sparse depth: needs --input d, rgbd or gd, "
                          f"not --input {args.input}")
+    if (args.no_head_residual and args.scaffold_head == "residual"
+            and not (getattr(args, "init_from", None) or getattr(args, "resume", None))):
+        raise ValueError("--no-head-residual drops the residual of the select or lines head: give --scaffold-head "
+                         "select or lines")
     if args.scaffold_head != "residual" and args.scaffold == "none":
         raise ValueError(f"--scaffold-head {args.scaffold_head} refines a scaffold: give --scaffold nearest, ipbasic or lines")
     if args.batch_size is None:

@@ -152,21 +152,23 @@ def local_candidates(sparse, scaffold, windows: tuple[int, ...] = SELECT_WINDOWS
     return torch.cat(out, dim=1)
 
 
-def select_depth(scaffold, candidates, raw):
+def select_depth(scaffold, candidates, raw, residual: bool = True):
     """The select head's depth.
 
     Args:
         scaffold: N x 1 x H x W metres (> 0).
         candidates: N x K x H x W metres (``local_candidates``).
         raw: N x (K + 2) x H x W network output: r (log-depth residual), g_raw (gate), z (K logits).
+        residual: False ignores r (the gated blend alone).
     Returns:
         N x 1 x H x W metres.
     """
     import torch
-    residual, gate_raw, logits = raw[:, :1], raw[:, 1:2], raw[:, 2:]
+    log_residual, gate_raw, logits = raw[:, :1], raw[:, 1:2], raw[:, 2:]
     gate = gate_raw + (gate_raw.clamp(0.0, 1.0) - gate_raw).detach()
     mixed = (torch.softmax(logits, dim=1) * candidates).sum(dim=1, keepdim=True)
-    return apply_residual(scaffold + gate * (mixed - scaffold), residual)
+    blended = scaffold + gate * (mixed - scaffold)
+    return apply_residual(blended, log_residual) if residual else blended
 
 
 def keep_lidar_depths(pred, sparse):

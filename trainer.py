@@ -388,6 +388,7 @@ class Trainer:
         else:
             return f"initial output {config['init_depth']:.2f} m"
         head = "" if config.get("scaffold_head", "residual") == "residual" else f", {config['scaffold_head']} head"
+        head += "" if config.get("head_residual", True) else " without residual"
         return f"scaffold {scaffold}{head} ({start})"
 
     # ------------------------------------------------------------------ loop
@@ -752,6 +753,7 @@ def _record_network_options(args: Namespace, config: Mapping[str, Any]) -> None:
                         "activation": "activation"}.items():
         setattr(args, option, config[key])
     args.no_skip = not config["skip"]
+    args.no_head_residual = not config["head_residual"]
 
 
 def check_resume_network(args: Namespace, explicit: set[str], state: Mapping[str, Any]) -> None:
@@ -775,6 +777,9 @@ def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
     config = DepthCompletionNet.from_config(state["model_config"]).to_config()
     changes = check_network_options(args, explicit, config, "--init-from", args.init_from,
                                     free=tuple(FREE_NETWORK_OPTIONS))
+    if not changes.get("head_residual", True) and config["scaffold_head"] == "residual":
+        raise InputError(f"--no-head-residual drops the residual of the select or lines head; --init-from "
+                         f"{args.init_from} has the residual head")
     state = {**state, "model_config": {**config, **changes}}
     _record_network_options(args, state["model_config"])
     if args.train_mode.endswith("photo") and "d" not in args.input:

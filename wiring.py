@@ -269,7 +269,7 @@ def _as_flags(message: str) -> str:
 NETWORK_OPTIONS = {"input": "modality", "layers": "layers", "width": "width", "scaffold": "scaffold",
                    "scaffold_head": "scaffold_head"}
 # Network options without weights of their own: a fine-tuning run (--init-from) may change them.
-FREE_NETWORK_OPTIONS = {"dropout": "dropout", "min_depth": "min_depth"}
+FREE_NETWORK_OPTIONS = {"dropout": "dropout", "min_depth": "min_depth", "no_head_residual": "head_residual"}
 # The other options that shape the network: given explicitly, they must match the checkpoint's.
 SHAPE_OPTIONS = {"pairs": ("pairs",), "maxpool": ("maxpool",), "no_skip": ("skip",), "activation": ("activation",),
                  "split": ("width", "depth_fraction"), "init_depth": ("init_depth",)}
@@ -327,7 +327,8 @@ def model_kwargs(args: Namespace, train_set=None) -> dict[str, Any]:
     return dict(modality=args.input, layers=args.layers, width=width, depth_fraction=depth_fraction,
                 skip=not args.no_skip, pairs=args.pairs, maxpool=args.maxpool, dropout=args.dropout,
                 activation=args.activation, min_depth=args.min_depth, init_depth=float(init_depth),
-                scaffold=getattr(args, "scaffold", "none"), scaffold_head=getattr(args, "scaffold_head", "residual"))
+                scaffold=getattr(args, "scaffold", "none"), scaffold_head=getattr(args, "scaffold_head", "residual"),
+                head_residual=not getattr(args, "no_head_residual", False))
 
 
 def auto_init_depth(dataset, n_samples: int = 16) -> float:

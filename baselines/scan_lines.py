@@ -9,17 +9,21 @@ image: points are dense along a scan line and sparse across lines, so it
    neighbourhood: the LiDAR sits above and behind the camera and sees background between foreground pixels);
 2. joins each line: a horizontal closer-wins dilation ``1 x line_width`` (on inverted depth, as IP-Basic),
    so a line becomes a continuous band;
-3. interpolates every column linearly in depth between the lines above and below each pixel (with a finite
-   ``edge_ratio``, two lines whose depths differ by more than that factor are an edge and the nearer line in
-   rows wins instead: measured worse on the synthetic world at every density);
+3. interpolates every column between the lines above and below each pixel, linearly in inverse depth (the
+   default, ``interpolation="inverse"``: on a plane 1 / depth is an affine function of the pixel's row, so a
+   road or a wall between two lines is interpolated exactly, where linear depth bows it away from the camera;
+   or ``"depth"``, the first version); with a finite ``edge_ratio``, two lines whose depths differ by more
+   than that factor are an edge and the nearer line in rows wins instead (measured worse on the synthetic
+   world at every density);
 4. copies the lowest line's depth down to the image's bottom and the topmost line's depth up to its top
    (IP-Basic's extension; without it the rows above the LiDAR would be empty), and fills the columns no line
    reaches from the nearest filled column.
 
 Nothing depends on the number of beams: the gaps are measured per column from the scan itself. The
 parameters (see-through window, line width, edge ratio) were chosen on the KITTI-scale synthetic world's
-validation frames at 16, 32 and 64 beams (experiments/scan_line_params.py; docs/sparse_lidar.md), never on
-real ground truth.
+validation frames at 16, 32 and 64 beams (experiments/scan_line_params.py; docs/sparse_lidar.md), the
+interpolation on the held-out scan lines of the real raw drive and of the synthetic world
+(experiments/scan_line_interpolation.py: no ground truth), never on real ground truth.
 
 Depth maps are H x W float32 metres, 0 = missing (as every baseline here).
 """
@@ -34,6 +38,8 @@ SEE_THROUGH_WINDOW = 5  # pixels: a point > SEE_THROUGH_M farther than the neare
 SEE_THROUGH_M = 1.5  # metres (KBNet's and criteria.remove_sparse_outliers' rule)
 LINE_WIDTH = 5  # pixels of the horizontal dilation that joins a scan line's points
 EDGE_RATIO = float("inf")  # interpolate between every two lines (a finite ratio: the nearer line at edges)
+INTERPOLATIONS = ("inverse", "depth")  # between two lines: linear in 1 / depth (exact on planes) or in depth
+INTERPOLATION = "inverse"
 INVERSION_DEPTH = 1000.0  # inversion constant of the closer-wins dilation (metres; above any LiDAR range)
 
 
@@ -72,8 +78,23 @@ def _neighbour_rows(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return above, below
 
 
+def check_interpolation(interpolation: str) -> None:
+    """ValueError naming ``interpolation`` unless it is one of INTERPOLATIONS."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+
+
+def interpolate_lines(z_above, z_below, t, interpolation: str = INTERPOLATION):
+    """Depth at the fraction ``t`` (0 = the line above, 1 = the line below) of the way between two lines of
+    depths ``z_above`` and ``z_below`` (metres, > 0; numpy arrays or torch tensors alike)."""
+    if interpolation == "depth":
+        return (1.0 - t) * z_above + t * z_below
+    # 1 / z linear in t; the lines' depths are > 0 wherever the result is used, the floor keeps the rest finite
+    return 1.0 / ((1.0 - t) / (z_above + 1e-6) + t / (z_below + 1e-6))
+
+
 def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line_width: int = LINE_WIDTH,
-                   edge_ratio: float = EDGE_RATIO) -> np.ndarray:
+                   edge_ratio: float = EDGE_RATIO, interpolation: str = INTERPOLATION) -> np.ndarray:
     """Complete a sparse LiDAR depth map along and between its scan lines (module docstring).
 
     Args:
@@ -81,6 +102,7 @@ def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line
         see_through_window: odd window of ``remove_see_through`` (1 = keep every point).
         line_width: odd width in pixels of the horizontal dilation that joins a line's points.
         edge_ratio: two lines' depths with ``max / min > 1 + edge_ratio`` are an edge: the nearer line wins.
+        interpolation: "inverse" (linear in 1 / depth between two lines) or "depth" (linear in depth).
     Returns:
         H x W float32 metres; every pixel filled (columns with no point within ``line_width // 2`` columns
         take the nearest filled column's depth, row by row), all zeros when ``sparse`` has no valid pixel.
@@ -88,6 +110,7 @@ def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line
     depth = check_sparse_depth(sparse, "sparse")
     if not edge_ratio >= 0:
         raise ValueError(f"edge_ratio must be >= 0, got {edge_ratio}")
+    check_interpolation(interpolation)
     joined = join_scan_lines(remove_see_through(depth, see_through_window), line_width)
     valid = joined > 0
     if not valid.any():
@@ -106,7 +129,7 @@ def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line
     else:
         same_surface = np.maximum(z_above, z_below) <= (1.0 + edge_ratio) * np.minimum(z_above, z_below)
     nearer_line = np.where(t <= 0.5, z_above, z_below)
-    between = np.where(same_surface, (1.0 - t) * z_above + t * z_below, nearer_line)
+    between = np.where(same_surface, interpolate_lines(z_above, z_below, t, interpolation), nearer_line)
     out = np.where(has_above & has_below, between, np.where(has_above, z_above, z_below))
     out = np.where(valid, joined, out).astype(np.float32)
     return _fill_empty_columns(out)

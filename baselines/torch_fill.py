@@ -52,7 +52,8 @@ import torch
 import torch.nn.functional as F
 
 from baselines.ip_basic import FAR_MARGIN, MAX_DEPTH
-from baselines.scan_lines import EDGE_RATIO, INVERSION_DEPTH, LINE_WIDTH, SEE_THROUGH_M, SEE_THROUGH_WINDOW
+from baselines.scan_lines import (EDGE_RATIO, INTERPOLATION, INVERSION_DEPTH, LINE_WIDTH, SEE_THROUGH_M,
+                                  SEE_THROUGH_WINDOW, check_interpolation, interpolate_lines)
 
 __all__ = ["ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch", "scan_line_neighbours_torch"]
 
@@ -644,7 +645,8 @@ def _gather_rows(index_map: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_THROUGH_WINDOW,
-                         line_width: int = LINE_WIDTH, edge_ratio: float = EDGE_RATIO) -> torch.Tensor:
+                         line_width: int = LINE_WIDTH, edge_ratio: float = EDGE_RATIO,
+                         interpolation: str = INTERPOLATION) -> torch.Tensor:
     """``baselines.scan_lines.scan_line_fill`` on an N x 1 x H x W batch (metres, 0 = missing), any device.
 
     Returns N x 1 x H x W float32 metres: equal to the numpy version up to float32 rounding.
@@ -652,6 +654,7 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     _check_input(sparse)
     if line_width < 1 or line_width % 2 == 0:
         raise ValueError(f"line_width must be odd and >= 1, got {line_width}")
+    check_interpolation(interpolation)
     batch, _, height, width = sparse.shape
     depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
     joined = _joined_lines(depth, see_through_window, line_width)
@@ -667,7 +670,7 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     else:
         same_surface = torch.maximum(z_above, z_below) <= (1.0 + edge_ratio) * torch.minimum(z_above, z_below)
     nearer_line = torch.where(t <= 0.5, z_above, z_below)
-    between = torch.where(same_surface, (1.0 - t) * z_above + t * z_below, nearer_line)
+    between = torch.where(same_surface, interpolate_lines(z_above, z_below, t, interpolation), nearer_line)
     out = torch.where(has_above & has_below, between, torch.where(has_above, z_above, z_below))
     out = torch.where(valid, joined, out)
     # columns no line reaches: the nearest filled column's depth, row by row (left on a tie)

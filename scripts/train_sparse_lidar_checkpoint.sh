@@ -25,6 +25,7 @@ PY=${PYTHON:-.venv/bin/python}
 LIDAR=${LIDAR:-hdl64e}
 PRETRAIN_EPOCHS=${PRETRAIN_EPOCHS:-12}
 FINETUNE_EPOCHS=${FINETUNE_EPOCHS:-36}
+THREADS=${THREADS:-2}
 for path in "$REAL/udacity_sfnd_kitti" "$REAL/kitti_dc_gt"; do
   [ -d "$path" ] || { echo "train_sparse_lidar_checkpoint.sh: $path not found (SHARED_REALDATA = $REAL)" >&2; exit 2; }
 done
@@ -38,19 +39,19 @@ fi
 # each stage resumes its run if it was interrupted
 PRE="$WORK/runs/sparse_lidar_pretrain"
 if [ -f "$PRE/last.pth" ]; then
-  "$PY" main.py --resume "$PRE/last.pth" --epochs "$PRETRAIN_EPOCHS" --threads 2 -w 0 --no-progress
+  "$PY" main.py --resume "$PRE/last.pth" --epochs "$PRETRAIN_EPOCHS" --threads "$THREADS" -w 0 --no-progress
 else
   "$PY" main.py --config configs/sparse_lidar_pretrain.toml --data-folder "$DATA" --epochs "$PRETRAIN_EPOCHS" \
-    --threads 2 -w 0 --result-dir "$WORK/runs" --no-progress
+    --threads "$THREADS" -w 0 --result-dir "$WORK/runs" --no-progress
 fi
 
 bash scripts/link_udacity_raw.sh "$REAL" "$WORK/raw"
 FINE="$WORK/runs/sparse_lidar_finetune"
 if [ -f "$FINE/last.pth" ]; then
-  "$PY" main.py --resume "$FINE/last.pth" --epochs "$FINETUNE_EPOCHS" --threads 2 -w 0 --no-progress
+  "$PY" main.py --resume "$FINE/last.pth" --epochs "$FINETUNE_EPOCHS" --threads "$THREADS" -w 0 --no-progress
 else
   "$PY" main.py --config configs/sparse_lidar_finetune.toml --data-folder "$WORK/raw" --init-from "$PRE/last.pth" \
-    --epochs "$FINETUNE_EPOCHS" --cameras image_02 --threads 2 -w 0 --result-dir "$WORK/runs" --no-progress
+    --epochs "$FINETUNE_EPOCHS" --cameras image_02 --threads "$THREADS" -w 0 --result-dir "$WORK/runs" --no-progress
 fi
 
 OUT="$WORK/sparse_lidar_rgbd.pth"

@@ -27,10 +27,25 @@ def scan(height=60, width=80, gap=6, depth_of_row=lambda r: 5.0 + 0.2 * r, holes
 
 def test_scan_line_fill_interpolates_linearly_between_lines_and_extends_beyond_them():
     d = scan()
-    out = scan_line_fill(d)
+    out = scan_line_fill(d, interpolation="depth")
     rows = np.arange(60)
     expected = 5.0 + 0.2 * np.clip(rows, 2, 56)  # linear between the first (row 2) and last (row 56) lines
     np.testing.assert_allclose(out, np.broadcast_to(expected[:, None], out.shape), rtol=1e-5)
+
+
+def test_scan_line_fill_interpolates_a_plane_exactly_in_inverse_depth():
+    """A plane seen by a pinhole camera has 1 / depth affine in the row (a road): the default interpolation
+    reproduces it between the lines, the linear-in-depth one bows it away from the camera."""
+    inverse_of_row = lambda r: 0.02 + 0.004 * r  # 50 m at row 0 .. 4 m at row 59
+    d = scan(depth_of_row=lambda r: 1.0 / inverse_of_row(r))
+    expected = 1.0 / inverse_of_row(np.clip(np.arange(60), 2, 56))[:, None]
+    np.testing.assert_allclose(scan_line_fill(d), np.broadcast_to(expected, d.shape), rtol=1e-4)
+    between = np.arange(60)[(np.arange(60) - 2) % 6 != 0][2:-4]  # rows between two lines
+    assert np.all(scan_line_fill(d, interpolation="depth")[between] > expected[between] + 1e-3)
+    with pytest.raises(ValueError, match="interpolation"):
+        scan_line_fill(d, interpolation="cubic")
+    with pytest.raises(ValueError, match="interpolation"):
+        scan_line_fill_torch(torch.from_numpy(d)[None, None], interpolation="cubic")
 
 
 def test_scan_line_fill_drops_points_seen_through_a_nearer_surface():
@@ -49,8 +64,9 @@ def test_scan_line_fill_of_an_empty_scan_is_zero_and_bad_input_is_refused():
         scan_line_fill(scan(), line_width=4)
 
 
-@pytest.mark.parametrize("edge_ratio", [float("inf"), 0.15])
-def test_torch_scan_line_fill_matches_numpy(edge_ratio):
+@pytest.mark.parametrize("edge_ratio, interpolation", [(float("inf"), "inverse"), (0.15, "inverse"),
+                                                       (float("inf"), "depth")])
+def test_torch_scan_line_fill_matches_numpy(edge_ratio, interpolation):
     rng = np.random.default_rng(0)
     batch = []
     for seed in range(3):
@@ -60,9 +76,10 @@ def test_torch_scan_line_fill_matches_numpy(edge_ratio):
         batch.append(d)
     batch.append(np.zeros((50, 70), np.float32))
     sparse = torch.from_numpy(np.stack(batch))[:, None]
-    out = scan_line_fill_torch(sparse, edge_ratio=edge_ratio)
+    out = scan_line_fill_torch(sparse, edge_ratio=edge_ratio, interpolation=interpolation)
     for got, d in zip(out[:, 0].numpy(), batch):
-        np.testing.assert_allclose(got, scan_line_fill(d, edge_ratio=edge_ratio), atol=1e-4)
+        np.testing.assert_allclose(got, scan_line_fill(d, edge_ratio=edge_ratio, interpolation=interpolation),
+                                   atol=1e-4)
     torch.testing.assert_close(scaffold_fill(sparse, "lines", backend="torch"),
                                scaffold_fill(sparse, "lines", backend="opencv"), atol=1e-4, rtol=0)
 
@@ -197,3 +214,106 @@ def test_sparse_lidar_study_scores_the_fills_and_a_checkpoint_and_draws_the_fram
     with pytest.raises(SystemExit) as exit_info:
         study.main(["--data-folder", str(tmp_path / "nowhere"), "--out", str(out)])
     assert exit_info.value.code == 2
+
+
+def test_scan_line_interpolation_experiment_scores_both_on_held_out_lines(tmp_path_factory, capsys):
+    """experiments/scan_line_interpolation.py on the tiny synthetic set: both interpolations are scored at the
+    dropped lines' points (finite, > 0), and a missing folder is a one-line rc 2."""
+    import importlib.util
+    from pathlib import Path
+    from tests.test_main import tiny_dataset_root
+    path = Path(__file__).resolve().parents[1] / "experiments" / "scan_line_interpolation.py"
+    spec = importlib.util.spec_from_file_location("scan_line_interpolation", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    root = tiny_dataset_root(tmp_path_factory)
+    scores = module.score_heldout(module.dataset_of("kitti", root, 3), 16)
+    assert set(scores) == {"inverse", "depth"}
+    assert all(np.isfinite(value) and value > 0 for triple in scores.values() for value in triple)
+    assert module.main(["--raw", str(root / "missing")]) == 2
+    assert "--raw" in capsys.readouterr().err
+
+
+def test_lines_head_without_residual_outputs_the_gated_blend_and_trains_from_a_checkpoint(tmp_path, tmp_path_factory):
+    """--no-head-residual: the lines head's r channel is ignored (the output is the gated blend of its candidates,
+    exactly); it can be switched off when fine-tuning a checkpoint that had it (--init-from), and is refused
+    for the plain residual head."""
+    from main import main as main_entry
+    from model import DepthCompletionNet
+    from scaffold import select_depth
+    from tests.test_main import tiny_args, tiny_dataset_root
+    torch.manual_seed(0)
+    net = DepthCompletionNet(modality="rgbd", layers=18, width=8, scaffold="lines", scaffold_head="lines",
+                             head_residual=False).eval()
+    torch.nn.init.normal_(net.convtf[0].weight, 0.0, 0.5)  # a trained-looking head: r, gate and logits all move
+    d = torch.from_numpy(scan(height=40, width=64, gap=5))[None, None]
+    batch = {"d": d, "rgb": torch.rand(1, 3, 40, 64) * 255}
+    with torch.no_grad():
+        scaffold = net.fill(batch)
+        candidates = net.candidates(batch, scaffold)
+        raw = net.raw_output(batch, scaffold, candidates)
+        blend = select_depth(net.base(scaffold), candidates, raw, residual=False)
+        torch.testing.assert_close(net(batch), blend.clamp(min=net.min_depth))
+        assert not torch.allclose(blend, select_depth(net.base(scaffold), candidates, raw))  # r would move it
+    root = tiny_dataset_root(tmp_path_factory)
+    common = ("--epochs", "1", "--max-train-samples", "2", "--max-val-samples", "1", "--thin-beams", "4",
+              "-m", "sparse", "-c", "l1log")
+    assert main_entry(tiny_args(root, tmp_path / "a", *common, "--scaffold", "lines", "--scaffold-head", "lines")) == 0
+    first = next((tmp_path / "a").rglob("last.pth"))
+    assert main_entry(tiny_args(root, tmp_path / "b", *common, "--init-from", str(first), "--no-head-residual")) == 0
+    state = torch.load(next((tmp_path / "b").rglob("last.pth")), weights_only=True)
+    assert state["model_config"]["head_residual"] is False and state["model_config"]["scaffold_head"] == "lines"
+    with pytest.raises(SystemExit) as exc:
+        options.parse_args(["--scaffold", "lines", "--no-head-residual"])
+    assert exc.value.code == 2
+
+
+def _experiment(name):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_lines_head_parts_of_an_untrained_head_are_the_fill(tmp_path_factory, tmp_path, capsys):
+    """experiments/lines_head_parts.py: an untrained lines head's blend and output are its fill exactly (gate 0,
+    r 0) on the tiny set's GT frames; a checkpoint without a select / lines head is a one-line rc 2."""
+    from model import DepthCompletionNet
+    from dataloaders.kitti_loader import KittiDepth, LoaderConfig
+    from tests.test_main import tiny_dataset_root
+    parts = _experiment("lines_head_parts")
+    root = tiny_dataset_root(tmp_path_factory)
+    net = DepthCompletionNet(modality="rgbd", layers=18, width=8, scaffold="lines", scaffold_head="lines").eval()
+    scores = parts.score_parts(net, KittiDepth(root, "val", LoaderConfig(modality="rgbd", max_samples=1)))
+    assert scores["fill_rmse"] > 0 and scores["gate"] == 0 and scores["abs_r"] == 0
+    assert scores["blend_rmse"] == pytest.approx(scores["fill_rmse"]) == pytest.approx(scores["output_rmse"])
+    plain = tmp_path / "plain.pth"
+    from helper import save_checkpoint
+    save_checkpoint(plain, {"model_config": DepthCompletionNet(modality="d", layers=18, width=8).to_config(),
+                            "model": DepthCompletionNet(modality="d", layers=18, width=8).state_dict()})
+    assert parts.main([str(plain), "--data-folder", str(root)]) == 2
+    assert "no select or lines head" in capsys.readouterr().err
+
+
+def test_guided_choice_probe_candidates_start_with_the_fill_and_skip_line_pixels():
+    """experiments/guided_choice_probe.py: 7 candidates, the first the scan-line fill; the between mask holds
+    pixels between two lines only; on a plane (1 / depth affine in the row) both extrapolations are exact."""
+    probe = _experiment("guided_choice_probe")
+    inverse_of_row = lambda r: 0.02 + 0.004 * r  # noqa: E731
+    d = torch.from_numpy(scan(height=40, width=64, gap=5, depth_of_row=lambda r: 1.0 / inverse_of_row(r),
+                              holes_every=1000))[None, None]
+    candidates, features, between = probe.guidance(d, torch.full((1, 3, 40, 64), 128.0))
+    assert candidates.shape == (1, probe.N_CANDIDATES, 40, 64) and features.shape[-2:] == (40, 64)
+    torch.testing.assert_close(candidates[:, :1], scan_line_fill_torch(d))
+    assert not between[d > 0].any() and between[0, 0, 3:7].all()
+    rows = torch.arange(40, dtype=torch.float32).reshape(1, 1, -1, 1)
+    inside = between & (rows > 12) & (rows < 32)  # two lines on each side
+    expected = (1.0 / inverse_of_row(rows)).expand_as(d)
+    for k in (5, 6):
+        torch.testing.assert_close(candidates[:, k:k + 1][inside], expected[inside], rtol=1e-4, atol=1e-4)
+    model = probe.PixelChoice(features.shape[1])
+    out = model(candidates, features)
+    assert out.shape == (1, 1, 40, 64) and torch.isfinite(out).all()

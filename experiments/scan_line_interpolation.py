@@ -1,0 +1,108 @@
+"""Choose how the scan-line fill interpolates between two lines, on held-out scan lines: no ground truth.
+
+    python experiments/scan_line_interpolation.py --raw RAW_DRIVES [--synthetic SYNTHETIC_KITTI_SIZE]
+        [--levels 16 32 64] [--max-frames 12]
+
+Each frame keeps K of its 64 scan lines (``wiring.thin_beams``: evenly spaced, a random phase; K = 64 hides a
+quarter of the points) and the fill of the kept lines is scored at the points of the lines it dropped, after the
+see-through points of the whole scan are removed (``criteria.remove_sparse_outliers``: the camera does not see
+them). RAW_DRIVES is a KITTI raw tree (``scripts/link_udacity_raw.sh`` makes one of ../shared/realdata's
+udacity_sfnd_kitti drive; each point's laser from its elevation), SYNTHETIC a ``make_synthetic_kitti.py
+--kitti-size`` world (exact laser index). Prints RMSE / MAE (mm) and the mean |log ratio| per interpolation and
+level; the choice written into ``baselines/scan_lines.INTERPOLATION`` is the one with the lower mean |log ratio|
+(scale-free: a far point weighs as much as a near one) at every level on every set given, and the script also
+names each RMSE or MAE cell the choice loses.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from baselines.scan_lines import INTERPOLATIONS  # noqa: E402
+from baselines.torch_fill import scan_line_fill_torch  # noqa: E402
+from criteria import remove_sparse_outliers  # noqa: E402
+from wiring import thin_beams  # noqa: E402
+
+N_BEAMS = 64  # the HDL-64E of KITTI and of the synthetic world
+
+
+def dataset_of(layout: str, root: Path, max_frames: int):
+    """The training frames of ``root`` with each point's laser (``beam``), at most ``max_frames``, evenly spaced."""
+    from dataloaders.factory import build_dataset
+    from dataloaders.kitti_loader import LoaderConfig
+    from dataloaders.raw_loader import SequenceConfig
+    if layout == "kitti_raw":
+        config = SequenceConfig(modality="d", with_beam=True, hflip=False, jitter=0.0, cameras=("image_02",),
+                                max_samples=max_frames)
+    else:
+        config = LoaderConfig(modality="d", with_beam=True, hflip=False, jitter=0.0, require_gt=False,
+                              max_samples=max_frames)
+    return build_dataset(layout, root, "train", config)
+
+
+def score_heldout(dataset, level: int, seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """{interpolation: (RMSE mm, MAE mm, mean |log(fill / target)|)} of the fill of ``level`` kept lines at the
+    dropped lines' points (see-through points removed), over the frames of ``dataset``."""
+    from torch.utils.data import default_collate
+    generator = torch.Generator().manual_seed(seed)
+    sums = {name: np.zeros(4) for name in INTERPOLATIONS}
+    for index in range(len(dataset)):
+        batch = default_collate([dataset[index]])
+        thinned = thin_beams(batch, [level], N_BEAMS, generator)
+        target = remove_sparse_outliers(batch["d"].float())
+        mask = thinned["d_hidden"] & (target > 0)
+        for name in INTERPOLATIONS:
+            fill = scan_line_fill_torch(thinned["d"], interpolation=name)
+            error = (fill[mask] - target[mask]) * 1000.0
+            log_ratio = torch.log(fill[mask].clamp(min=0.1) / target[mask]).abs()
+            sums[name] += [float((error ** 2).sum()), float(error.abs().sum()), float(log_ratio.sum()),
+                           int(mask.sum())]
+    return {name: (float(np.sqrt(s[0] / s[3])), s[1] / s[3], s[2] / s[3]) for name, s in sums.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--raw", type=Path, required=True, help="KITTI raw tree of real drives (velodyne_points)")
+    parser.add_argument("--synthetic", type=Path, help="a make_synthetic_kitti.py --kitti-size world")
+    parser.add_argument("--levels", type=int, nargs="+", default=[16, 32, 64])
+    parser.add_argument("--max-frames", type=int, default=12)
+    args = parser.parse_args(argv)
+    for flag, path in (("--raw", args.raw), ("--synthetic", args.synthetic)):
+        if path is not None and not path.is_dir():
+            print(f"scan_line_interpolation.py: {flag} {path} is not a folder", file=sys.stderr)
+            return 2
+    sets = [("real drive (held-out lines)", "kitti_raw", args.raw)]
+    if args.synthetic is not None:
+        sets.append(("synthetic world (held-out lines)", "kitti", args.synthetic))
+    print("| frames | lines | " + " | ".join(f"{name}: RMSE / MAE / mean abs log" for name in INTERPOLATIONS) + " |")
+    print("|" + " --- |" * (2 + len(INTERPOLATIONS)))
+    wins = {name: True for name in INTERPOLATIONS}
+    losses: dict[str, list[str]] = {name: [] for name in INTERPOLATIONS}
+    for title, layout, root in sets:
+        dataset = dataset_of(layout, root, args.max_frames)
+        for level in args.levels:
+            scores = score_heldout(dataset, level)
+            cells = " | ".join(f"{r:.0f} / {m:.0f} / {g:.4f}" for r, m, g in scores.values())
+            print(f"| {title} | {level} | {cells} |", flush=True)
+            for name in INTERPOLATIONS:
+                others = [scores[o] for o in INTERPOLATIONS if o != name]
+                wins[name] &= all(scores[name][2] <= o[2] for o in others)
+                for column, metric in ((0, "RMSE"), (1, "MAE")):
+                    if any(scores[name][column] > o[column] for o in others):
+                        losses[name].append(f"{metric} at {level} lines on the {title.split(' (')[0]}")
+    winners = [name for name, won in wins.items() if won]
+    if not winners:
+        print("lower mean |log ratio| at every level: neither")
+        return 0
+    print(f"lower mean |log ratio| at every level: {winners[0]}; it loses "
+          + ("; ".join(losses[winners[0]]) or "no RMSE or MAE cell"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
