@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from baselines.torch_fill import _depth_at_rows, scan_line_fill_torch, scan_line_rows_torch  # noqa: E402
 from criteria import remove_sparse_outliers  # noqa: E402
 from wiring import thin_beams  # noqa: E402
@@ -102,8 +102,8 @@ def training_pixels(raw_root: Path, levels: list[int], repeats: int = 2, seed: i
     """(features P x F, candidates P x 7, targets P metres) at the dropped lines' points of the raw drive's
     training frames (each frame thinned ``repeats`` times per level, a random phase)."""
     from torch.utils.data import default_collate
-    from scan_line_interpolation import dataset_of
-    dataset = dataset_of("kitti_raw", raw_root, 1000)
+    from heldout_lines import lines_dataset
+    dataset = lines_dataset(raw_root, "train")
     generator = torch.Generator().manual_seed(seed)
     xs, cs, ts = [], [], []
     for _ in range(repeats):

@@ -3,10 +3,8 @@
     python experiments/scan_line_interpolation.py --raw RAW_DRIVES [--synthetic SYNTHETIC_KITTI_SIZE]
         [--levels 16 32 64] [--max-frames 12]
 
-Each frame keeps K of its 64 scan lines (``wiring.thin_beams``: evenly spaced, a random phase; K = 64 hides a
-quarter of the points) and the fill of the kept lines is scored at the points of the lines it dropped, after the
-see-through points of the whole scan are removed (``criteria.remove_sparse_outliers``: the camera does not see
-them). RAW_DRIVES is a KITTI raw tree (``scripts/link_udacity_raw.sh`` makes one of ../shared/realdata's
+Each training frame keeps K of its 64 scan lines and the fill of the kept lines is scored at the points of the
+lines it dropped, see-through points removed (``scripts/heldout_lines.py``'s yardstick). RAW_DRIVES is a KITTI raw tree (``scripts/link_udacity_raw.sh`` makes one of ../shared/realdata's
 udacity_sfnd_kitti drive; each point's laser from its elevation), SYNTHETIC a ``make_synthetic_kitti.py
 --kitti-size`` world (exact laser index). Prints RMSE / MAE (mm) and the mean |log ratio| per interpolation and
 level; the choice written into ``baselines/scan_lines.INTERPOLATION`` is the one with the lower mean |log ratio|
@@ -19,50 +17,19 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from baselines.scan_lines import INTERPOLATIONS  # noqa: E402
-from baselines.torch_fill import scan_line_fill_torch  # noqa: E402
-from criteria import remove_sparse_outliers  # noqa: E402
-from wiring import thin_beams  # noqa: E402
-
-N_BEAMS = 64  # the HDL-64E of KITTI and of the synthetic world
+from heldout_lines import fill_predictor, lines_dataset, score_heldout_lines  # noqa: E402
 
 
-def dataset_of(layout: str, root: Path, max_frames: int):
-    """The training frames of ``root`` with each point's laser (``beam``), at most ``max_frames``, evenly spaced."""
-    from dataloaders.factory import build_dataset
-    from dataloaders.kitti_loader import LoaderConfig
-    from dataloaders.raw_loader import SequenceConfig
-    if layout == "kitti_raw":
-        config = SequenceConfig(modality="d", with_beam=True, hflip=False, jitter=0.0, cameras=("image_02",),
-                                max_samples=max_frames)
-    else:
-        config = LoaderConfig(modality="d", with_beam=True, hflip=False, jitter=0.0, require_gt=False,
-                              max_samples=max_frames)
-    return build_dataset(layout, root, "train", config)
 
-
-def score_heldout(dataset, level: int, seed: int = 0) -> dict[str, tuple[float, float, float]]:
-    """{interpolation: (RMSE mm, MAE mm, mean |log(fill / target)|)} of the fill of ``level`` kept lines at the
-    dropped lines' points (see-through points removed), over the frames of ``dataset``."""
-    from torch.utils.data import default_collate
-    generator = torch.Generator().manual_seed(seed)
-    sums = {name: np.zeros(4) for name in INTERPOLATIONS}
-    for index in range(len(dataset)):
-        batch = default_collate([dataset[index]])
-        thinned = thin_beams(batch, [level], N_BEAMS, generator)
-        target = remove_sparse_outliers(batch["d"].float())
-        mask = thinned["d_hidden"] & (target > 0)
-        for name in INTERPOLATIONS:
-            fill = scan_line_fill_torch(thinned["d"], interpolation=name)
-            error = (fill[mask] - target[mask]) * 1000.0
-            log_ratio = torch.log(fill[mask].clamp(min=0.1) / target[mask]).abs()
-            sums[name] += [float((error ** 2).sum()), float(error.abs().sum()), float(log_ratio.sum()),
-                           int(mask.sum())]
-    return {name: (float(np.sqrt(s[0] / s[3])), s[1] / s[3], s[2] / s[3]) for name, s in sums.items()}
+def score_interpolations(dataset, level: int) -> dict[str, tuple[float, float, float]]:
+    """{interpolation: (RMSE mm, MAE mm, mean |log(fill / target)|)} of the scan-line fill of ``level`` kept lines
+    at the dropped lines' points (``heldout_lines.score_heldout_lines``)."""
+    predictors = {name: fill_predictor("scan_lines", interpolation=name) for name in INTERPOLATIONS}
+    scores = score_heldout_lines(dataset, predictors, level)
+    return {name: (s["rmse"], s["mae"], s["log_mae"]) for name, s in scores.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,9 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     wins = {name: True for name in INTERPOLATIONS}
     losses: dict[str, list[str]] = {name: [] for name in INTERPOLATIONS}
     for title, layout, root in sets:
-        dataset = dataset_of(layout, root, args.max_frames)
+        dataset = lines_dataset(root, "train", args.max_frames, layout)
         for level in args.levels:
-            scores = score_heldout(dataset, level)
+            scores = score_interpolations(dataset, level)
             cells = " | ".join(f"{r:.0f} / {m:.0f} / {g:.4f}" for r, m, g in scores.values())
             print(f"| {title} | {level} | {cells} |", flush=True)
             for name in INTERPOLATIONS:

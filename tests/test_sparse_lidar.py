@@ -227,7 +227,7 @@ def test_scan_line_interpolation_experiment_scores_both_on_held_out_lines(tmp_pa
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     root = tiny_dataset_root(tmp_path_factory)
-    scores = module.score_heldout(module.dataset_of("kitti", root, 3), 16)
+    scores = module.score_interpolations(module.lines_dataset(root, "train", 3, layout="kitti"), 16)
     assert set(scores) == {"inverse", "depth"}
     assert all(np.isfinite(value) and value > 0 for triple in scores.values() for value in triple)
     assert module.main(["--raw", str(root / "missing")]) == 2
@@ -317,3 +317,28 @@ def test_guided_choice_probe_candidates_start_with_the_fill_and_skip_line_pixels
     model = probe.PixelChoice(features.shape[1])
     out = model(candidates, features)
     assert out.shape == (1, 1, 40, 64) and torch.isfinite(out).all()
+
+
+def test_heldout_lines_scores_between_the_kept_lines_and_chooses_by_the_rule(tmp_path_factory, tmp_path, capsys):
+    """scripts/heldout_lines.py: an untrained lines head scores as its fill at the dropped lines' points, a
+    predictor that returns its thinned input is worse, the rule picks the checkpoint closer to the fill, and a
+    missing folder is a one-line rc 2."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import heldout_lines
+    from model import DepthCompletionNet
+    from tests.test_main import tiny_dataset_root
+    root = tiny_dataset_root(tmp_path_factory)
+    dataset = heldout_lines.lines_dataset(root, "train", 2, layout="kitti")
+    net = DepthCompletionNet(modality="rgbd", layers=18, width=8, scaffold="lines", scaffold_head="lines").eval()
+    predictors = {"scan_lines": heldout_lines.fill_predictor("scan_lines"),
+                  "net": heldout_lines.network_predictor(net),
+                  "spy": lambda batch: batch["d"].clamp(min=1.0)}  # 1 m at every dropped point
+    scores = heldout_lines.score_heldout_lines(dataset, predictors, 4)
+    assert scores["net"]["rmse"] == pytest.approx(scores["scan_lines"]["rmse"], rel=1e-5)
+    assert scores["net"]["n_points"] > 0 and scores["spy"]["rmse"] > scores["scan_lines"]["rmse"]
+    results = {4: {**scores, "worse": {"rmse": 2 * scores["net"]["rmse"], "mae": 2 * scores["net"]["mae"]}}}
+    assert heldout_lines.choose(results, ["worse", "net"], [4]) == "net"
+    assert heldout_lines.main(["--raw", str(tmp_path / "missing")]) == 2
+    assert "--raw" in capsys.readouterr().err
