@@ -218,8 +218,10 @@ def _add_model_options(group) -> None:
                             "Short runs reach the scene's depth range in a few steps instead of tens")
     group.add_argument("--scaffold", default="none", choices=SCAFFOLDS,
                        help="beyond the paper: refine a classical fill of the input LiDAR (nearest, "
-                            "ipbasic or lines, the scan-line fill for sparse LiDARs): the fill is a second depth input and the output is fill x exp(r), "
-                            "r initialised to 0 (the untrained network outputs the fill); none = the paper")
+                            "ipbasic or lines, the scan-line fill for sparse LiDARs, or adaptive: IP-Basic for a dense scan, the scan-line fill for "
+                            "a sparser one): the fill is a second depth input and the output is fill x exp(r), "
+                            "r initialised to 0 (the untrained network outputs the fill); none = the paper. With "
+                            "--init-from one fill may replace the checkpoint's")
     group.add_argument("--scaffold-head", default="residual", choices=SCAFFOLD_HEADS,
                        help="with --scaffold: residual = fill x exp(r); select = the network also blends the "
                             "farthest / nearest LiDAR depths of 5, 9, 15 px windows around each pixel (a "

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SCAFFOLDS = ("none", "nearest", "ipbasic", "lines")
+SCAFFOLDS = ("none", "nearest", "ipbasic", "lines", "adaptive")
 
 
 def fill_numpy(depth: np.ndarray, kind: str) -> np.ndarray:
@@ -34,6 +34,9 @@ def fill_numpy(depth: np.ndarray, kind: str) -> np.ndarray:
     if kind == "lines":
         from baselines.scan_lines import scan_line_fill
         return scan_line_fill(depth)
+    if kind == "adaptive":
+        from baselines.scan_lines import adaptive_fill
+        return adaptive_fill(depth)
     raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
 
 
@@ -45,8 +48,9 @@ def scaffold_fill(sparse, kind: str, backend: str = "auto"):
 
     Args:
         sparse: N x 1 x H x W sparse depth, metres (0 = no point), any device and float dtype.
-        kind: "nearest", "ipbasic" or "lines" (``baselines``: nearest-neighbour fill, IP-Basic fast with
-            extrapolation to the top and Gaussian blur, the scan-line fill).
+        kind: "nearest", "ipbasic", "lines" or "adaptive" (``baselines``: nearest-neighbour fill, IP-Basic fast
+            with extrapolation to the top and Gaussian blur, the scan-line fill, or per image IP-Basic for a dense
+            scan and the scan-line fill for a sparser one).
         backend: "opencv" (``baselines.nearest`` / ``baselines.ip_basic`` on the CPU, image by image: every
             figure of this project), "torch" (``baselines.torch_fill``: batched, on ``sparse``'s device, traceable
             by torch.export; equal to OpenCV's within 1 cm on >= 99.9 % of the pixels of real frames), or "auto":
@@ -62,7 +66,7 @@ def scaffold_fill(sparse, kind: str, backend: str = "auto"):
     if backend == "torch" or (backend == "auto" and sparse.device.type != "cpu"):
         from baselines import torch_fill
         fill = {"nearest": torch_fill.nearest_fill_torch, "ipbasic": torch_fill.ip_basic_fill_torch,
-                "lines": torch_fill.scan_line_fill_torch}.get(kind)
+                "lines": torch_fill.scan_line_fill_torch, "adaptive": torch_fill.adaptive_fill_torch}.get(kind)
         if fill is None:
             raise ValueError(f"scaffold must be one of {SCAFFOLDS[1:]} here, got {kind!r}")
         return fill(finite_depth(sparse.detach().float()))

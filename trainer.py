@@ -776,7 +776,7 @@ def load_init_state(args: Namespace, explicit: set[str]) -> dict[str, Any]:
         raise InputError(f"--init-from {args.init_from}: the checkpoint holds no network")
     config = DepthCompletionNet.from_config(state["model_config"]).to_config()
     changes = check_network_options(args, explicit, config, "--init-from", args.init_from,
-                                    free=tuple(FREE_NETWORK_OPTIONS))
+                                    free=(*FREE_NETWORK_OPTIONS, "scaffold"))
     if not changes.get("head_residual", True) and config["scaffold_head"] == "residual":
         raise InputError(f"--no-head-residual drops the residual of the select or lines head; --init-from "
                          f"{args.init_from} has the residual head")

@@ -279,17 +279,23 @@ def check_network_options(args: Namespace, explicit: set[str], config: Mapping[s
                           checkpoint: Path, free: tuple[str, ...] = ()) -> dict[str, Any]:
     """The explicitly given network options against a checkpoint's ``model_config``.
 
-    Returns the changes of the options in ``free`` (config key -> value); any other explicit option that
-    disagrees with the checkpoint is an InputError naming it (it would otherwise be silently ignored).
+    Returns the changes of the options in ``free`` (config key -> value; "scaffold" in ``free`` lets one fill
+    replace another, never "none"); any other explicit option that disagrees with the checkpoint is an InputError
+    naming it (it would otherwise be silently ignored).
     """
+    changes = {}
     for option, key in NETWORK_OPTIONS.items():
+        if (option == "scaffold" and "scaffold" in free and option in explicit and "none" not in (args.scaffold,
+                                                                                                 config[key])):
+            if args.scaffold != config[key]:  # one fill for another: the same input channels and weights
+                changes[key] = args.scaffold
+            continue
         if option in explicit and getattr(args, option) != config[key]:
             flag_name = "--" + option.replace("_", "-")
             raise InputError(f"{flag_name} {getattr(args, option)} disagrees with {flag} {checkpoint}, whose "
                              f"network has {key} {config[key]!r}: omit {flag_name}")
     init_depth = getattr(args, "init_depth", 0.0)
     wanted = model_kwargs(Namespace(**{**vars(args), "init_depth": 0.0 if init_depth == "auto" else init_depth}))
-    changes = {}
     for option, key in FREE_NETWORK_OPTIONS.items():
         if option in explicit and float(wanted[key]) != float(config[key]):
             if option not in free:

@@ -40,6 +40,7 @@ LINE_WIDTH = 5  # pixels of the horizontal dilation that joins a scan line's poi
 EDGE_RATIO = float("inf")  # interpolate between every two lines (a finite ratio: the nearer line at edges)
 INTERPOLATIONS = ("inverse", "depth")  # between two lines: linear in 1 / depth (exact on planes) or in depth
 INTERPOLATION = "inverse"
+DENSE_GAP_ROWS = 7.0  # adaptive fill: a scan whose median gap between lines is this or less is dense: IP-Basic
 INVERSION_DEPTH = 1000.0  # inversion constant of the closer-wins dilation (metres; above any LiDAR range)
 
 
@@ -147,3 +148,26 @@ def _fill_empty_columns(depth: np.ndarray) -> np.ndarray:
     use_left = (left >= 0) & ((right >= W) | (np.arange(W)[None, :] - left <= right - np.arange(W)[None, :]))
     nearest = np.where(use_left, depth[rows, np.clip(left, 0, W - 1)], depth[rows, np.clip(right, 0, W - 1)])
     return np.where(filled, depth, nearest).astype(np.float32)
+
+
+def median_line_gap(sparse) -> float:
+    """The median, over the pixels between two joined scan lines, of the rows between those lines (inf when no
+    pixel lies between two lines): about 6 for KITTI's 64-line scans at 352 x 1216, 12 at 32 lines, 22 at 16."""
+    depth = check_sparse_depth(sparse, "sparse")
+    joined = join_scan_lines(remove_see_through(depth))
+    valid = joined > 0
+    above, below = _neighbour_rows(valid)
+    between = (above >= 0) & (below < joined.shape[0]) & ~valid
+    return float(np.median(below[between] - above[between])) if between.any() else float("inf")
+
+
+def adaptive_fill(sparse, *, dense_gap_rows: float = DENSE_GAP_ROWS) -> np.ndarray:
+    """IP-Basic for a dense scan (median line gap <= ``dense_gap_rows``), the scan-line fill for a sparser one.
+
+    Why: at KITTI's 64 lines, whose gaps IP-Basic's 5 x 5 dilation bridges, IP-Basic scores better than the
+    scan-line fill on the held-out points of real drives and on the synthetic world, and no worse on the real
+    frames with GT taken together; from 48 lines down the scan-line fill wins everywhere
+    (``scripts/heldout_lines.py``; docs/sparse_lidar.md). H x W metres in and out, as the other fills."""
+    from baselines.ip_basic import ip_basic_fill
+    depth = check_sparse_depth(sparse, "sparse")
+    return ip_basic_fill(depth) if median_line_gap(depth) <= dense_gap_rows else scan_line_fill(depth)

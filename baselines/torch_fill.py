@@ -52,10 +52,11 @@ import torch
 import torch.nn.functional as F
 
 from baselines.ip_basic import FAR_MARGIN, MAX_DEPTH
-from baselines.scan_lines import (EDGE_RATIO, INTERPOLATION, INVERSION_DEPTH, LINE_WIDTH, SEE_THROUGH_M,
-                                  SEE_THROUGH_WINDOW, check_interpolation, interpolate_lines)
+from baselines.scan_lines import (DENSE_GAP_ROWS, EDGE_RATIO, INTERPOLATION, INVERSION_DEPTH, LINE_WIDTH,
+                                  SEE_THROUGH_M, SEE_THROUGH_WINDOW, check_interpolation, interpolate_lines)
 
-__all__ = ["ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch", "scan_line_neighbours_torch"]
+__all__ = ["adaptive_fill_torch", "ip_basic_fill_torch", "nearest_fill_torch", "scan_line_fill_torch",
+           "scan_line_neighbours_torch"]
 
 # OpenCV's DIST_L2 / DIST_MASK_5 weights (1, 1.4, 2.1969 pixels) in 16-bit fixed point.
 AXIS, DIAGONAL, KNIGHT = 65536, 91750, 143976
@@ -681,3 +682,30 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     nearest = torch.where(use_left, torch.gather(out, 2, left.clamp(0, width - 1).long()),
                           torch.gather(out, 2, right.clamp(0, width - 1).long()))
     return torch.where(filled, out, nearest).reshape(batch, 1, height, width)
+
+
+@torch.no_grad()
+def median_line_gap_torch(sparse: torch.Tensor) -> torch.Tensor:
+    """``baselines.scan_lines.median_line_gap`` of each image of an N x 1 x H x W batch: N float32 rows (inf where
+    no pixel lies between two lines), numpy's median (the mean of the two middle values for an even count), by a
+    sort rather than ``nanquantile`` so that the exported program has it."""
+    _check_input(sparse)
+    batch, _, height, width = sparse.shape
+    joined, rows = scan_line_rows_torch(sparse)
+    above, below = rows[:, 0], rows[:, 1]
+    between = (above >= 0) & (below < height) & (joined == 0)
+    gaps = torch.where(between, (below - above).to(torch.float32), torch.full_like(joined, float("inf")))
+    ordered = gaps.reshape(batch, -1).sort(dim=1).values  # the gaps first, inf after them
+    count = between.reshape(batch, -1).sum(dim=1, keepdim=True)
+    low = torch.gather(ordered, 1, ((count - 1) // 2).clamp(min=0))
+    high = torch.gather(ordered, 1, (count // 2).clamp(max=ordered.shape[1] - 1))
+    median = (0.5 * (low + high)).reshape(batch)
+    return torch.where(count.reshape(batch) > 0, median, torch.full_like(median, float("inf")))
+
+
+@torch.no_grad()
+def adaptive_fill_torch(sparse: torch.Tensor, *, dense_gap_rows: float = DENSE_GAP_ROWS) -> torch.Tensor:
+    """``baselines.scan_lines.adaptive_fill`` on an N x 1 x H x W batch: per image, IP-Basic when its median line
+    gap is <= ``dense_gap_rows``, else the scan-line fill (both computed: no host round trip)."""
+    dense = (median_line_gap_torch(sparse) <= dense_gap_rows).reshape(-1, 1, 1, 1)
+    return torch.where(dense, ip_basic_fill_torch(sparse), scan_line_fill_torch(sparse))

@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         if not net.select:
             print(f"lines_head_parts.py: {path} has no select or lines head", file=sys.stderr)
             return 2
-        nets[path.name] = net
+        nets[path.name if sum(p.name == path.name for p in args.checkpoints) == 1 else str(path)] = net
     print("| checkpoint | input | fill | blend (no r) | output | mean gate | mean abs r |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for spec in args.sparsify:

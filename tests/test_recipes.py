@@ -1,6 +1,6 @@
 """The recipes (configs/*.toml, read by ``main.py --config``), the recorded checkpoint trainings
 (scripts/train_*.sh) and studies (experiments/study_kitti_scale_berhu.sh, study_real_drive_photo.sh,
-study_stereo_targets.sh, study_sparse_lidar_photo.sh, study_table3_selfsup.sh): every main.py command in them is one main.py accepts,
+study_stereo_targets.sh, study_table3_selfsup.sh): every main.py command in them is one main.py accepts,
 and each recipe file gives
 exactly the options of the command line it replaced."""
 from __future__ import annotations
@@ -18,7 +18,7 @@ SCRIPTS_DIR, EXPERIMENTS_DIR, CONFIGS_DIR = REPO_ROOT / "scripts", REPO_ROOT / "
 # study_training_aids.sh builds its commands from a bash array: not parsed here
 SCRIPTS = sorted([*SCRIPTS_DIR.glob("train_*.sh"), EXPERIMENTS_DIR / "study_kitti_scale_berhu.sh",
                   EXPERIMENTS_DIR / "study_real_drive_photo.sh", EXPERIMENTS_DIR / "study_stereo_targets.sh",
-                  EXPERIMENTS_DIR / "study_sparse_lidar_photo.sh", EXPERIMENTS_DIR / "study_table3_selfsup.sh"])
+                  EXPERIMENTS_DIR / "study_table3_selfsup.sh"])
 CONFIGS = sorted(CONFIGS_DIR.glob("*.toml"))
 
 

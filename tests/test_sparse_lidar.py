@@ -236,8 +236,8 @@ def test_scan_line_interpolation_experiment_scores_both_on_held_out_lines(tmp_pa
 
 def test_lines_head_without_residual_outputs_the_gated_blend_and_trains_from_a_checkpoint(tmp_path, tmp_path_factory):
     """--no-head-residual: the lines head's r channel is ignored (the output is the gated blend of its candidates,
-    exactly); it can be switched off when fine-tuning a checkpoint that had it (--init-from), and is refused
-    for the plain residual head."""
+    exactly); it can be switched off when fine-tuning a checkpoint that had it (--init-from), as the fill can be
+    swapped for another (not for none), and it is refused for the plain residual head."""
     from main import main as main_entry
     from model import DepthCompletionNet
     from scaffold import select_depth
@@ -260,9 +260,12 @@ def test_lines_head_without_residual_outputs_the_gated_blend_and_trains_from_a_c
               "-m", "sparse", "-c", "l1log")
     assert main_entry(tiny_args(root, tmp_path / "a", *common, "--scaffold", "lines", "--scaffold-head", "lines")) == 0
     first = next((tmp_path / "a").rglob("last.pth"))
-    assert main_entry(tiny_args(root, tmp_path / "b", *common, "--init-from", str(first), "--no-head-residual")) == 0
+    assert main_entry(tiny_args(root, tmp_path / "b", *common, "--init-from", str(first), "--no-head-residual",
+                                "--scaffold", "adaptive")) == 0
     state = torch.load(next((tmp_path / "b").rglob("last.pth")), weights_only=True)
     assert state["model_config"]["head_residual"] is False and state["model_config"]["scaffold_head"] == "lines"
+    assert state["model_config"]["scaffold"] == "adaptive"  # one fill may replace another when fine-tuning
+    assert main_entry(tiny_args(root, tmp_path / "c", *common, "--init-from", str(first), "--scaffold", "none")) == 2
     with pytest.raises(SystemExit) as exc:
         options.parse_args(["--scaffold", "lines", "--no-head-residual"])
     assert exc.value.code == 2
@@ -342,3 +345,26 @@ def test_heldout_lines_scores_between_the_kept_lines_and_chooses_by_the_rule(tmp
     assert heldout_lines.choose(results, ["worse", "net"], [4]) == "net"
     assert heldout_lines.main(["--raw", str(tmp_path / "missing")]) == 2
     assert "--raw" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("gap, dense", [(4, True), (12, False)])
+def test_adaptive_fill_is_ip_basic_for_a_dense_scan_and_the_scan_line_fill_for_a_sparse_one(gap, dense):
+    """The adaptive fill (--scaffold adaptive) switches per image on the median gap between scan lines, numpy and
+    torch alike, in one batch of a dense and a sparse scan."""
+    from baselines import ip_basic_fill
+    from baselines.scan_lines import adaptive_fill, median_line_gap
+    from baselines.torch_fill import adaptive_fill_torch, median_line_gap_torch
+    d = scan(height=60, width=80, gap=gap, depth_of_row=lambda r: 1.0 / (0.02 + 0.004 * r))
+    assert median_line_gap(d) == gap
+    expected = ip_basic_fill(d) if dense else scan_line_fill(d)
+    np.testing.assert_allclose(adaptive_fill(d), expected, atol=1e-5)
+    other = scan(height=60, width=80, gap=16 - gap)
+    batch = torch.from_numpy(np.stack([d, other]))[:, None]
+    torch.testing.assert_close(median_line_gap_torch(batch), torch.tensor([float(gap), float(16 - gap)]))
+    out = adaptive_fill_torch(batch)
+    np.testing.assert_allclose(out[0, 0].numpy(), expected, atol=1e-3)
+    np.testing.assert_allclose(out[1, 0].numpy(), adaptive_fill(other), atol=1e-3)
+    torch.testing.assert_close(scaffold_fill(batch, "adaptive", backend="torch"),
+                               scaffold_fill(batch, "adaptive", backend="opencv"), atol=1e-3, rtol=0)
+    assert median_line_gap(np.zeros((8, 9))) == float("inf")
+    assert median_line_gap_torch(torch.zeros(1, 1, 8, 9)).item() == float("inf")
