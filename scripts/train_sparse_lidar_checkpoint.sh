@@ -21,7 +21,7 @@
 # world's validation frames: WORK_DIR/study_real/sparse_lidar.md, WORK_DIR/study_synthetic/sparse_lidar.md.
 # Resumable: rerun the same command after an interruption. LIDAR=vlp16|hdl32e|os1_64 pre-trains on another
 # sensor's geometry instead (make_synthetic_kitti.py --lidar).
-# Wall time: about 45 min on the idle 2-core machine (docs/sparse_lidar.md).
+# Wall time: about 46 min on the idle 2-core machine (stage 2 24.5 min; docs/sparse_lidar.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/sparse_lidar}
