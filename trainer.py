@@ -751,9 +751,8 @@ def _record_network_options(args: Namespace, config: Mapping[str, Any]) -> None:
     """The options of ``args`` set to the network of ``config`` (so that args.json says what was trained)."""
     for option, key in {**NETWORK_OPTIONS, **FREE_NETWORK_OPTIONS, "pairs": "pairs", "maxpool": "maxpool",
                         "activation": "activation"}.items():
-        setattr(args, option, config[key])
+        setattr(args, option, not config[key] if option.startswith("no_") else config[key])
     args.no_skip = not config["skip"]
-    args.no_head_residual = not config["head_residual"]
 
 
 def check_resume_network(args: Namespace, explicit: set[str], state: Mapping[str, Any]) -> None:

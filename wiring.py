@@ -285,12 +285,11 @@ def check_network_options(args: Namespace, explicit: set[str], config: Mapping[s
     """
     changes = {}
     for option, key in NETWORK_OPTIONS.items():
-        if (option == "scaffold" and "scaffold" in free and option in explicit and "none" not in (args.scaffold,
-                                                                                                 config[key])):
-            if args.scaffold != config[key]:  # one fill for another: the same input channels and weights
-                changes[key] = args.scaffold
+        if option not in explicit or getattr(args, option) == config[key]:
             continue
-        if option in explicit and getattr(args, option) != config[key]:
+        if option == "scaffold" and "scaffold" in free and "none" not in (args.scaffold, config[key]):
+            changes[key] = args.scaffold  # one fill for another: the same input channels and weights
+        else:
             flag_name = "--" + option.replace("_", "-")
             raise InputError(f"{flag_name} {getattr(args, option)} disagrees with {flag} {checkpoint}, whose "
                              f"network has {key} {config[key]!r}: omit {flag_name}")

@@ -112,12 +112,24 @@ def scan_line_fill(sparse, *, see_through_window: int = SEE_THROUGH_WINDOW, line
     if not edge_ratio >= 0:
         raise ValueError(f"edge_ratio must be >= 0, got {edge_ratio}")
     check_interpolation(interpolation)
+    return _fill_from_lines(*_scan_lines(depth, see_through_window, line_width), edge_ratio, interpolation)
+
+
+def _scan_lines(depth: np.ndarray, see_through_window: int = SEE_THROUGH_WINDOW,
+                line_width: int = LINE_WIDTH) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The joined lines of an H x W depth map (metres, 0 between them) and, per pixel, the rows of the nearest
+    line pixel at or above it (-1 = none) and at or below it (H = none)."""
     joined = join_scan_lines(remove_see_through(depth, see_through_window), line_width)
+    return (joined, *_neighbour_rows(joined > 0))
+
+
+def _fill_from_lines(joined: np.ndarray, above: np.ndarray, below: np.ndarray, edge_ratio: float = EDGE_RATIO,
+                     interpolation: str = INTERPOLATION) -> np.ndarray:
+    """Steps 3-4 of the fill on ``_scan_lines``' output: H x W float32 metres (zeros without any line)."""
     valid = joined > 0
     if not valid.any():
-        return np.zeros_like(depth)
+        return np.zeros_like(joined)
     H, W = joined.shape
-    above, below = _neighbour_rows(valid)
     cols = np.broadcast_to(np.arange(W)[None, :], (H, W))
     has_above, has_below = above >= 0, below < H
     z_above = np.where(has_above, joined[np.clip(above, 0, H - 1), cols], 0.0)
@@ -150,15 +162,16 @@ def _fill_empty_columns(depth: np.ndarray) -> np.ndarray:
     return np.where(filled, depth, nearest).astype(np.float32)
 
 
+def _median_gap(joined: np.ndarray, above: np.ndarray, below: np.ndarray) -> float:
+    """``median_line_gap`` of ``_scan_lines``' output."""
+    between = (above >= 0) & (below < joined.shape[0]) & (joined <= 0)
+    return float(np.median(below[between] - above[between])) if between.any() else float("inf")
+
+
 def median_line_gap(sparse) -> float:
     """The median, over the pixels between two joined scan lines, of the rows between those lines (inf when no
     pixel lies between two lines): about 6 for KITTI's 64-line scans at 352 x 1216, 12 at 32 lines, 22 at 16."""
-    depth = check_sparse_depth(sparse, "sparse")
-    joined = join_scan_lines(remove_see_through(depth))
-    valid = joined > 0
-    above, below = _neighbour_rows(valid)
-    between = (above >= 0) & (below < joined.shape[0]) & ~valid
-    return float(np.median(below[between] - above[between])) if between.any() else float("inf")
+    return _median_gap(*_scan_lines(check_sparse_depth(sparse, "sparse")))
 
 
 def adaptive_fill(sparse, *, dense_gap_rows: float = DENSE_GAP_ROWS) -> np.ndarray:
@@ -170,4 +183,5 @@ def adaptive_fill(sparse, *, dense_gap_rows: float = DENSE_GAP_ROWS) -> np.ndarr
     (``scripts/heldout_lines.py``; docs/sparse_lidar.md). H x W metres in and out, as the other fills."""
     from baselines.ip_basic import ip_basic_fill
     depth = check_sparse_depth(sparse, "sparse")
-    return ip_basic_fill(depth) if median_line_gap(depth) <= dense_gap_rows else scan_line_fill(depth)
+    lines = _scan_lines(depth)  # the lines are found once: for the gap and, when sparse, for the fill
+    return ip_basic_fill(depth) if _median_gap(*lines) <= dense_gap_rows else _fill_from_lines(*lines)

@@ -597,10 +597,9 @@ def scan_line_rows_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     the nearest line pixel above, below, of the second line above and the second below in its column:
     N x 4 x H x W int32 (-1 = none above, H = none below)."""
     _check_input(sparse)
-    batch, _, height, width = sparse.shape
-    depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
-    joined = _joined_lines(depth, see_through_window, line_width)
-    above, below = _lines_above_below(joined)  # nearest line rows at or above (-1 = none) / below (H = none)
+    height = sparse.shape[-2]
+    # nearest line rows at or above (-1 = none) / below (H = none)
+    joined, above, below = _scan_lines_torch(sparse, see_through_window, line_width)
     # the line before the line above: the nearest line pixel at or above the row above the line's top row
     above_of_row = torch.cat([torch.full_like(above[:, :1], -1), above[:, :-1]], dim=1)
     below_of_row = torch.cat([below[:, 1:], torch.full_like(below[:, :1], height)], dim=1)
@@ -657,11 +656,26 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
         raise ValueError(f"line_width must be odd and >= 1, got {line_width}")
     check_interpolation(interpolation)
     batch, _, height, width = sparse.shape
+    lines = _scan_lines_torch(sparse, see_through_window, line_width)
+    return _fill_from_lines_torch(*lines, edge_ratio, interpolation).reshape(batch, 1, height, width)
+
+
+def _scan_lines_torch(sparse: torch.Tensor, see_through_window: int = SEE_THROUGH_WINDOW,
+                      line_width: int = LINE_WIDTH) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The joined lines of an N x 1 x H x W batch (N x H x W metres, 0 between them) and, per pixel, the rows of
+    the nearest line pixel at or above it (-1 = none) and at or below it (H = none), N x H x W int32."""
+    batch, _, height, width = sparse.shape
     depth = torch.nan_to_num(sparse.reshape(batch, height, width).to(torch.float32), nan=0.0)
     joined = _joined_lines(depth, see_through_window, line_width)
+    return (joined, *_lines_above_below(joined))
+
+
+def _fill_from_lines_torch(joined: torch.Tensor, above: torch.Tensor, below: torch.Tensor,
+                           edge_ratio: float = EDGE_RATIO, interpolation: str = INTERPOLATION) -> torch.Tensor:
+    """Steps 3-4 of the scan-line fill on ``_scan_lines_torch``' output: N x H x W float32 metres."""
+    height, width = joined.shape[-2:]
     valid = joined > 0
-    rows = torch.arange(height, device=depth.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
-    above, below = _lines_above_below(joined)  # nearest line rows at or above (-1 = none) / below (H = none)
+    rows = torch.arange(height, device=joined.device, dtype=torch.int32).reshape(1, -1, 1).expand_as(joined)
     has_above, has_below = above >= 0, below < height
     z_above, z_below = _depth_at_rows(joined, above), _depth_at_rows(joined, below)
     gap = torch.clamp(below - above, min=1).to(torch.float32)
@@ -676,23 +690,17 @@ def scan_line_fill_torch(sparse: torch.Tensor, *, see_through_window: int = SEE_
     out = torch.where(valid, joined, out)
     # columns no line reaches: the nearest filled column's depth, row by row (left on a tie)
     filled = out > 0
-    cols = torch.arange(width, device=depth.device, dtype=torch.int32).reshape(1, 1, -1).expand_as(out)
+    cols = torch.arange(width, device=joined.device, dtype=torch.int32).reshape(1, 1, -1).expand_as(out)
     left, right = (index.transpose(-1, -2) for index in _lines_above_below(out.transpose(-1, -2)))
     use_left = (left >= 0) & ((right >= width) | (cols - left <= right - cols))
     nearest = torch.where(use_left, torch.gather(out, 2, left.clamp(0, width - 1).long()),
                           torch.gather(out, 2, right.clamp(0, width - 1).long()))
-    return torch.where(filled, out, nearest).reshape(batch, 1, height, width)
+    return torch.where(filled, out, nearest)
 
 
-@torch.no_grad()
-def median_line_gap_torch(sparse: torch.Tensor) -> torch.Tensor:
-    """``baselines.scan_lines.median_line_gap`` of each image of an N x 1 x H x W batch: N float32 rows (inf where
-    no pixel lies between two lines), numpy's median (the mean of the two middle values for an even count), by a
-    sort rather than ``nanquantile`` so that the exported program has it."""
-    _check_input(sparse)
-    batch, _, height, width = sparse.shape
-    joined, rows = scan_line_rows_torch(sparse)
-    above, below = rows[:, 0], rows[:, 1]
+def _median_gap_torch(joined: torch.Tensor, above: torch.Tensor, below: torch.Tensor) -> torch.Tensor:
+    """``median_line_gap_torch`` of ``_scan_lines_torch``' output: N float32 rows."""
+    batch, height = joined.shape[0], joined.shape[-2]
     between = (above >= 0) & (below < height) & (joined == 0)
     gaps = torch.where(between, (below - above).to(torch.float32), torch.full_like(joined, float("inf")))
     ordered = gaps.reshape(batch, -1).sort(dim=1).values  # the gaps first, inf after them
@@ -704,8 +712,19 @@ def median_line_gap_torch(sparse: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def median_line_gap_torch(sparse: torch.Tensor) -> torch.Tensor:
+    """``baselines.scan_lines.median_line_gap`` of each image of an N x 1 x H x W batch: N float32 rows (inf where
+    no pixel lies between two lines), numpy's median (the mean of the two middle values for an even count), by a
+    sort rather than ``nanquantile`` so that the exported program has it."""
+    _check_input(sparse)
+    return _median_gap_torch(*_scan_lines_torch(sparse))
+
+
+@torch.no_grad()
 def adaptive_fill_torch(sparse: torch.Tensor, *, dense_gap_rows: float = DENSE_GAP_ROWS) -> torch.Tensor:
     """``baselines.scan_lines.adaptive_fill`` on an N x 1 x H x W batch: per image, IP-Basic when its median line
-    gap is <= ``dense_gap_rows``, else the scan-line fill (both computed: no host round trip)."""
-    dense = (median_line_gap_torch(sparse) <= dense_gap_rows).reshape(-1, 1, 1, 1)
-    return torch.where(dense, ip_basic_fill_torch(sparse), scan_line_fill_torch(sparse))
+    gap is <= ``dense_gap_rows``, else the scan-line fill (both computed: no host round trip; the lines once)."""
+    _check_input(sparse)
+    lines = _scan_lines_torch(sparse)
+    dense = (_median_gap_torch(*lines) <= dense_gap_rows).reshape(-1, 1, 1, 1)
+    return torch.where(dense, ip_basic_fill_torch(sparse), _fill_from_lines_torch(*lines).unsqueeze(1))

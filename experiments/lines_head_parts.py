@@ -33,7 +33,8 @@ def head_parts(net, batch) -> dict[str, torch.Tensor]:
     floor = net.min_depth
     return {"fill": base.clamp(min=floor),
             "blend": select_depth(base, candidates, raw, residual=False).clamp(min=floor),
-            "output": net(batch), "gate": raw[:, 1:2].clamp(0.0, 1.0), "residual": raw[:, :1]}
+            "output": net.scale_output(raw, scaffold, candidates),  # = net(batch), without running it again
+            "gate": raw[:, 1:2].clamp(0.0, 1.0), "residual": raw[:, :1]}
 
 
 def score_parts(net, dataset) -> dict[str, float]:
@@ -71,17 +72,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.data_folder.is_dir():
         print(f"lines_head_parts.py: --data-folder {args.data_folder} is not a folder", file=sys.stderr)
         return 2
-    nets = {}
-    for path in args.checkpoints:
-        try:
-            net, _ = load_model(path, torch.device("cpu"))
-        except InputError as exc:
-            print(f"lines_head_parts.py: {exc}", file=sys.stderr)
-            return 2
-        if not net.select:
-            print(f"lines_head_parts.py: {path} has no select or lines head", file=sys.stderr)
-            return 2
-        nets[path.name if sum(p.name == path.name for p in args.checkpoints) == 1 else str(path)] = net
+    try:
+        loaded = [(path, load_model(path, torch.device("cpu"))[0]) for path in args.checkpoints]
+    except InputError as exc:
+        print(f"lines_head_parts.py: {exc}", file=sys.stderr)
+        return 2
+    plain = [path for path, net in loaded if not net.select]
+    if plain:
+        print(f"lines_head_parts.py: {plain[0]} has no select or lines head", file=sys.stderr)
+        return 2
+    names = [path.name for path in args.checkpoints]
+    nets = {(path.name if names.count(path.name) == 1 else str(path)): net for path, net in loaded}
     print("| checkpoint | input | fill | blend (no r) | output | mean gate | mean abs r |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for spec in args.sparsify:

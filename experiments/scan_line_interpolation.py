@@ -24,12 +24,12 @@ from heldout_lines import fill_predictor, lines_dataset, score_heldout_lines  # 
 
 
 
-def score_interpolations(dataset, level: int) -> dict[str, tuple[float, float, float]]:
-    """{interpolation: (RMSE mm, MAE mm, mean |log(fill / target)|)} of the scan-line fill of ``level`` kept lines
-    at the dropped lines' points (``heldout_lines.score_heldout_lines``)."""
+def score_interpolations(dataset, levels) -> dict[int, dict[str, tuple[float, float, float]]]:
+    """{level: {interpolation: (RMSE mm, MAE mm, mean |log(fill / target)|)}} of the scan-line fill of each number
+    of kept lines at the dropped lines' points (``heldout_lines.score_heldout_lines``)."""
     predictors = {name: fill_predictor("scan_lines", interpolation=name) for name in INTERPOLATIONS}
-    scores = score_heldout_lines(dataset, predictors, level)
-    return {name: (s["rmse"], s["mae"], s["log_mae"]) for name, s in scores.items()}
+    return {level: {name: (s["rmse"], s["mae"], s["log_mae"]) for name, s in scores.items()}
+            for level, scores in score_heldout_lines(dataset, predictors, levels).items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,8 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     losses: dict[str, list[str]] = {name: [] for name in INTERPOLATIONS}
     for title, layout, root in sets:
         dataset = lines_dataset(root, "train", args.max_frames, layout)
-        for level in args.levels:
-            scores = score_interpolations(dataset, level)
+        for level, scores in score_interpolations(dataset, args.levels).items():
             cells = " | ".join(f"{r:.0f} / {m:.0f} / {g:.4f}" for r, m, g in scores.values())
             print(f"| {title} | {level} | {cells} |", flush=True)
             for name in INTERPOLATIONS:

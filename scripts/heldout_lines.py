@@ -50,33 +50,35 @@ def lines_dataset(root: Path, split: str, max_frames: int | None = None, layout:
     return build_dataset(layout, root, split, config)
 
 
-def score_heldout_lines(dataset, predictors: dict, level: int, seed: int = 0) -> dict[str, dict[str, float]]:
-    """{name: {"rmse", "mae" (mm), "log_mae", "n_points"}} of each predictor at the dropped lines' points.
+def score_heldout_lines(dataset, predictors: dict, levels, seed: int = 0) -> dict[int, dict[str, dict[str, float]]]:
+    """{level: {name: {"rmse", "mae" (mm), "log_mae", "n_points"}}} of each predictor at the dropped lines' points.
 
     Args:
-        dataset: frames with "d" (1 x H x W metres), "rgb" and "beam" (``lines_dataset``).
+        dataset: frames with "d" (1 x H x W metres), "rgb" and "beam" (``lines_dataset``), each read once.
         predictors: name -> callable(batch) -> N x 1 x H x W metres, given the thinned batch.
-        level: scan lines kept of ``N_BEAMS``.
-        seed: the thinning's generator seed (the same lines for every predictor).
+        levels: scan lines kept of ``N_BEAMS``, one thinning per level and frame.
+        seed: the thinnings' generator seed (per level; the same lines for every predictor).
     """
     from torch.utils.data import default_collate
     from criteria import remove_sparse_outliers
     from wiring import thin_beams
-    generator = torch.Generator().manual_seed(seed)
-    sums = {name: np.zeros(4) for name in predictors}
+    generators = {level: torch.Generator().manual_seed(seed) for level in levels}
+    sums = {level: {name: np.zeros(4) for name in predictors} for level in levels}
     for index in range(len(dataset)):
         batch = default_collate([dataset[index]])
-        thinned = thin_beams(batch, [level], N_BEAMS, generator)
         target = remove_sparse_outliers(batch["d"].float())
-        mask = thinned["d_hidden"] & (target > 0)
-        for name, predict in predictors.items():
-            pred = predict(thinned).float()
-            error = (pred[mask] - target[mask]) * 1000.0
-            log_ratio = torch.log(pred[mask].clamp(min=0.1) / target[mask]).abs()
-            sums[name] += [float((error ** 2).sum()), float(error.abs().sum()), float(log_ratio.sum()),
-                           int(mask.sum())]
-    return {name: {"rmse": float(np.sqrt(s[0] / max(s[3], 1))), "mae": s[1] / max(s[3], 1),
-                   "log_mae": s[2] / max(s[3], 1), "n_points": int(s[3])} for name, s in sums.items()}
+        for level in levels:
+            thinned = thin_beams(batch, [level], N_BEAMS, generators[level])
+            mask = thinned["d_hidden"] & (target > 0)
+            for name, predict in predictors.items():
+                pred = predict(thinned).float()
+                error = (pred[mask] - target[mask]) * 1000.0
+                log_ratio = torch.log(pred[mask].clamp(min=0.1) / target[mask]).abs()
+                sums[level][name] += [float((error ** 2).sum()), float(error.abs().sum()), float(log_ratio.sum()),
+                                      int(mask.sum())]
+    return {level: {name: {"rmse": float(np.sqrt(s[0] / max(s[3], 1))), "mae": s[1] / max(s[3], 1),
+                           "log_mae": s[2] / max(s[3], 1), "n_points": int(s[3])} for name, s in by_name.items()}
+            for level, by_name in sums.items()}
 
 
 def fill_predictor(name: str, **options):
@@ -90,11 +92,9 @@ def fill_predictor(name: str, **options):
 
 
 def network_predictor(net):
-    """callable(batch) -> the network's prediction (eval mode, CPU, no grad)."""
-    def predict(batch):
-        with torch.no_grad():
-            return net({key: value for key, value in batch.items() if isinstance(value, torch.Tensor)})
-    return predict
+    """callable(batch) -> the network's prediction (``wiring.predict_batch``: eval mode, CPU, no grad)."""
+    from wiring import predict_batch
+    return lambda batch: predict_batch(net, batch, torch.device("cpu"))
 
 
 def choose(results: dict, checkpoints: list[str], levels) -> str:
@@ -136,25 +136,22 @@ def main(argv: list[str] | None = None) -> int:
         print("heldout_lines.py: --checkpoints names a file twice", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    predictors = {name: fill_predictor(name) for name in FILLS}
-    for path in args.checkpoints:
-        try:
-            net, _ = load_model(path, torch.device("cpu"))
-        except InputError as exc:
-            print(f"heldout_lines.py: {exc}", file=sys.stderr)
-            return 2
-        predictors[str(path)] = network_predictor(net)
+    try:
+        nets = {str(path): load_model(path, torch.device("cpu"))[0] for path in args.checkpoints}
+    except InputError as exc:
+        print(f"heldout_lines.py: {exc}", file=sys.stderr)
+        return 2
+    predictors = {**{name: fill_predictor(name) for name in FILLS},
+                  **{name: network_predictor(net) for name, net in nets.items()}}
     try:
         dataset = lines_dataset(args.raw, args.split, args.max_frames)
     except (FileNotFoundError, ValueError) as exc:
         print(f"heldout_lines.py: --raw {args.raw}: {exc}", file=sys.stderr)
         return 2
-    results = {}
-    for level in args.levels:
-        results[level] = score_heldout_lines(dataset, predictors, level)
-        print(f"{level} lines: " + ", ".join(f"{Path(name).name if name not in FILLS else name} "
-                                            f"{r['rmse']:.0f} / {r['mae']:.0f}"
-                                            for name, r in results[level].items()), flush=True)
+    results = score_heldout_lines(dataset, predictors, args.levels)
+    for level, by_name in results.items():
+        print(f"{level} lines: " + ", ".join(f"{Path(name).name} {r['rmse']:.0f} / {r['mae']:.0f}"
+                                            for name, r in by_name.items()), flush=True)
     lines = [f"# Held-out scan lines of {args.raw} ({args.split}, {len(dataset)} frames), RMSE / MAE mm", "",
              *table(results, list(predictors), args.levels)]
     chosen = None

@@ -227,7 +227,7 @@ def test_scan_line_interpolation_experiment_scores_both_on_held_out_lines(tmp_pa
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     root = tiny_dataset_root(tmp_path_factory)
-    scores = module.score_interpolations(module.lines_dataset(root, "train", 3, layout="kitti"), 16)
+    scores = module.score_interpolations(module.lines_dataset(root, "train", 3, layout="kitti"), [16])[16]
     assert set(scores) == {"inverse", "depth"}
     assert all(np.isfinite(value) and value > 0 for triple in scores.values() for value in triple)
     assert module.main(["--raw", str(root / "missing")]) == 2
@@ -338,7 +338,7 @@ def test_heldout_lines_scores_between_the_kept_lines_and_chooses_by_the_rule(tmp
     predictors = {"scan_lines": heldout_lines.fill_predictor("scan_lines"),
                   "net": heldout_lines.network_predictor(net),
                   "spy": lambda batch: batch["d"].clamp(min=1.0)}  # 1 m at every dropped point
-    scores = heldout_lines.score_heldout_lines(dataset, predictors, 4)
+    scores = heldout_lines.score_heldout_lines(dataset, predictors, [4])[4]
     assert scores["net"]["rmse"] == pytest.approx(scores["scan_lines"]["rmse"], rel=1e-5)
     assert scores["net"]["n_points"] > 0 and scores["spy"]["rmse"] > scores["scan_lines"]["rmse"]
     results = {4: {**scores, "worse": {"rmse": 2 * scores["net"]["rmse"], "mae": 2 * scores["net"]["mae"]}}}
